@@ -1,0 +1,62 @@
+"""The ``piezohil`` command line: one console script, one subcommand per job.
+
+Each subcommand lives in the module that owns the job and exposes
+``register(subparsers)`` which adds its parser and sets ``func``; the func returns an exit code.
+Modules are imported lazily so that ``piezohil dbc`` does not pay for scipy and a broken
+optional part cannot take the whole command line down.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (subcommand, module that registers it). Keep sorted by the order a user meets them.
+COMMANDS: list[tuple[str, str]] = [
+    ("modes", "controller.commands.modes"),
+    ("rig", "controller.commands.rig"),
+]
+
+
+class UsageError(Exception):
+    """A user error: printed as one line, exit code 2, no traceback."""
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="piezohil",
+        description="MIMSC active vibration control of piezo-actuated beams, with a plant emulator "
+        "and CAN/serial hardware-in-the-loop runtime.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, module in COMMANDS:
+        if only is not None and name != only:
+            # Still list it in --help without importing its module.
+            sub.add_parser(name, help=f"(see piezohil {name} --help)")
+            continue
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    known = {name for name, _ in COMMANDS}
+    first = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(first if first in known else None)
+    args = parser.parse_args(argv)
+    from plant_emulator.rig import RigError  # local: keep `piezohil --help` light
+
+    try:
+        return int(args.func(args) or 0)
+    except (RigError, UsageError) as exc:
+        print(f"piezohil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``piezohil`` command line, one module each."""
