@@ -1,0 +1,100 @@
+"""From a rig to an offline closed-loop run: design model, law, step, load, and both the
+controlled and the uncontrolled simulation.
+
+Choices the paper leaves open, fixed here and used throughout a study:
+- control step: eq. (29), ``dt = (1/10) 2 pi / omega_max`` with ``omega_max`` the highest
+  *modelled* mode (all modes unless ``[control] modes`` truncates), unless ``[control] step`` is set;
+- horizon ``t*``: ``[control] horizon``, default 0.1 s (about 14 periods of the steel cantilever's
+  first mode; 0.05 s and 0.2 s are shown in the study);
+- time-sharing interval: ``[control] time_sharing_interval``, default one period of the highest
+  modelled mode, ``2 pi / omega_max`` (ten control steps): every window holds for a whole cycle of
+  the fastest mode it may control, and a full cycle through all windows stays shorter than the
+  fundamental's period (see the study for the effect of other intervals).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from plant_emulator import beam as beammod, modal
+from plant_emulator.rig import Rig
+
+from . import laws
+from .simulation import Load, Member, SimResult, control_step, simulate
+
+
+@dataclass
+class Setup:
+    """Everything needed to simulate a rig offline."""
+
+    rig: Rig
+    plant: modal.ModalModel
+    law: laws.ModalLaw | None
+    dt: float
+    horizon: float
+    load: Load
+    voltage_limits: np.ndarray
+
+    @property
+    def interval(self) -> float:
+        return self.law.interval if self.law else 0.0
+
+
+def load_of(rig: Rig) -> Load:
+    ex = rig.excitation
+    if ex.kind in ("impulse", "sine", "none"):
+        return Load(ex.kind, rig.excitation_node, ex.amplitude, ex.duration, ex.frequency, ex.start)
+    raise laws.DesignError(f"offline simulation supports impulse and sine excitation, not {ex.kind!r}")
+
+
+def modelled_modes(rig: Rig, plant: modal.ModalModel) -> int:
+    return plant.n_modes if rig.control.modes in (0, None) else min(rig.control.modes, plant.n_modes)
+
+
+def setup(rig: Rig, skip_singular: bool = False) -> Setup:
+    """Design the rig's law on its FE model and choose the step, horizon and load."""
+    model = beammod.build(rig.beam)
+    plant = modal.analyse(model)
+    n_c = modelled_modes(rig, plant)
+    omega_max = plant.omega[n_c - 1]
+    c = rig.control
+    dt = c.step or control_step(omega_max)
+    interval = c.time_sharing_interval or 2 * np.pi / omega_max
+    law = None
+    if c.enabled and rig.beam.actuators:
+        law = laws.design(c.law, plant.omega[:n_c], plant.B[:n_c], c.weighting, interval, skip_singular)
+    vlim = model.voltage_limits.copy()
+    if rig.limits.voltage:
+        vlim = np.minimum(vlim, rig.limits.voltage)
+    return Setup(rig, plant, law, dt, c.horizon, load_of(rig), vlim)
+
+
+def run(s: Setup, controlled: bool = True) -> SimResult:
+    """One simulation of ``s`` (controlled or not)."""
+    m = Member(s.plant, s.law if controlled else None, s.load, s.rig.control.damping, s.voltage_limits)
+    return simulate([m], s.dt, s.horizon)[0]
+
+
+def run_pair(s: Setup) -> tuple[SimResult, SimResult]:
+    """(uncontrolled, controlled) runs of ``s`` in one batch."""
+    mems = [Member(s.plant, None, s.load, s.rig.control.damping, s.voltage_limits),
+            Member(s.plant, s.law, s.load, s.rig.control.damping, s.voltage_limits)]
+    u, c = simulate(mems, s.dt, s.horizon)
+    return u, c
+
+
+def with_actuators(rig: Rig, elements: list[int], thickness: float | None = None, material=None) -> Rig:
+    """A copy of ``rig`` with its actuators (the first actuator's kind, or the given one) moved to
+    ``elements``."""
+    proto = rig.beam.actuators[0] if rig.beam.actuators else None
+    mat = material or (proto.material if proto else None)
+    t = thickness or (proto.thickness if proto else None)
+    if mat is None or t is None:
+        raise laws.DesignError("no actuator to copy: give material and thickness")
+    acts = [beammod.Actuator(e, mat, t) for e in elements]
+    return replace(rig, beam=rig.beam.with_actuators(acts))
+
+
+def with_control(rig: Rig, **kw) -> Rig:
+    return replace(rig, control=replace(rig.control, **kw))
