@@ -15,6 +15,9 @@ import sys
 COMMANDS: list[tuple[str, str]] = [
     ("modes", "controller.commands.modes"),
     ("rig", "controller.commands.rig"),
+    ("simulate", "controller.commands.simulate"),
+    ("place", "controller.commands.place"),
+    ("study", "controller.commands.study"),
 ]
 
 
@@ -46,10 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(first if first in known else None)
     args = parser.parse_args(argv)
     from plant_emulator.rig import RigError  # local: keep `piezohil --help` light
+    from controller.laws import DesignError
 
     try:
         return int(args.func(args) or 0)
-    except (RigError, UsageError) as exc:
+    except (RigError, UsageError, DesignError) as exc:
         print(f"piezohil {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

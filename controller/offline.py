@@ -4,8 +4,9 @@ controlled and the uncontrolled simulation.
 Choices the paper leaves open, fixed here and used throughout a study:
 - control step: eq. (29), ``dt = (1/10) 2 pi / omega_max`` with ``omega_max`` the highest
   *modelled* mode (all modes unless ``[control] modes`` truncates), unless ``[control] step`` is set;
-- horizon ``t*``: ``[control] horizon``, default 0.1 s (about 14 periods of the steel cantilever's
-  first mode; 0.05 s and 0.2 s are shown in the study);
+- horizon ``t*``: ``[control] horizon``, default 0.2 s: long enough that the controlled indices
+  of the paper's baseline (one 4.2 mm PZT on element 1, R = 50) are within 0.3 % of their 0.4 s
+  values, so an index measures the whole controlled transient (28 periods of the first mode);
 - time-sharing interval: ``[control] time_sharing_interval``, default one period of the highest
   modelled mode, ``2 pi / omega_max`` (ten control steps): every window holds for a whole cycle of
   the fastest mode it may control, and a full cycle through all windows stays shorter than the

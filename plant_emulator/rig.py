@@ -81,7 +81,7 @@ class Control:
     time_sharing_interval: float = 0.0
     rate: float = 5000.0
     step: float = 0.0
-    horizon: float = 0.1
+    horizon: float = 0.2
     damping: float = 0.0
     enabled: bool = True
 
