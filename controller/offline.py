@@ -56,7 +56,7 @@ def modelled_modes(rig: Rig, plant: modal.ModalModel) -> int:
 def setup(rig: Rig, skip_singular: bool = False) -> Setup:
     """Design the rig's law on its FE model and choose the step, horizon and load."""
     model = beammod.build(rig.beam)
-    plant = modal.analyse(model)
+    plant = modal.analyse(model, rig.control.plant_modes or None)
     n_c = modelled_modes(rig, plant)
     omega_max = plant.omega[n_c - 1]
     c = rig.control

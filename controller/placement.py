@@ -55,7 +55,7 @@ class Evaluator:
         else:
             wmax = 0.0
             for e in range(1, self.n_el + 1):
-                p = modal.analyse(beammod.build(with_actuators(rig, [e]).beam))
+                p = modal.analyse(beammod.build(with_actuators(rig, [e]).beam), rig.control.plant_modes or None)
                 wmax = max(wmax, p.omega[modelled_modes(rig, p) - 1])
             self.dt = control_step(wmax)
         self.load = load_of(rig)
@@ -63,7 +63,7 @@ class Evaluator:
     def _member(self, elements: tuple[int, ...]) -> Member | None:
         r = with_actuators(self.rig, list(elements))
         model = beammod.build(r.beam)
-        plant = modal.analyse(model)
+        plant = modal.analyse(model, r.control.plant_modes or None)
         n_c = modelled_modes(r, plant)
         c = r.control
         interval = c.time_sharing_interval or 2 * np.pi / plant.omega[n_c - 1]

@@ -73,7 +73,9 @@ class Control:
     ``modes``: how many modes the controller models (0 = all). ``time_sharing_interval`` [s]
     (0 = one control step). ``rate`` [Hz] of the runtime loop; ``step`` [s] of the offline
     simulation (0 = eq. 29). ``horizon`` [s] of the offline simulation and indices.
-    ``damping``: modal damping ratio of the plant in offline studies."""
+    ``damping``: modal damping ratio of the plant in offline studies. ``plant_modes``: FE modes
+    kept in the offline plant (0 = all; the exact discretisation needs no small step for the stiff
+    ones, so truncating only saves time)."""
 
     law: str = "mimsc"
     weighting: float = 50.0
@@ -83,6 +85,7 @@ class Control:
     step: float = 0.0
     horizon: float = 0.2
     damping: float = 0.0
+    plant_modes: int = 0
     enabled: bool = True
 
 
@@ -377,8 +380,11 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
         step=r.value(c, "step", "control", float, d.step, nonneg=True),
         horizon=r.value(c, "horizon", "control", float, d.horizon, positive=True),
         damping=r.value(c, "damping", "control", float, d.damping, nonneg=True),
+        plant_modes=r.value(c, "plant_modes", "control", int, d.plant_modes, nonneg=True),
         enabled=r.value(c, "enabled", "control", bool, d.enabled),
     )
+    if control.plant_modes and control.modes and control.plant_modes < control.modes:
+        raise r.fail("control.plant_modes", f"must be at least control.modes ({control.modes}) or 0 (all)")
     if control.damping >= 1:
         raise r.fail("control.damping", f"modal damping ratio must be below 1, got {control.damping}")
 

@@ -186,3 +186,70 @@ def test_univariate_from_a_bad_start_on_a_finer_beam():
     uni = placement.univariate(r, 2, start=(7, 8), evaluator=ev)
     ex = placement.exhaustive(r, 2, evaluator=ev)
     assert uni.J <= ex.J * (1 + 1e-9) or uni.elements == ex.elements
+
+
+def test_simulate_cli_json(cli, tmp_path):
+    import json
+
+    png = tmp_path / "h.png"
+    proc = cli("simulate", "steel-cantilever", "--json", "--plot", str(png), check=True)
+    d = json.loads(proc.stdout)
+    for k in ("U_d", "U_c", "U_E", "peak_displacement_m", "peak_voltage_v", "clamped_samples", "frequencies_hz"):
+        assert k in d
+    assert len(d["peak_voltage_v"]) == 1 and d["peak_voltage_v"][0] <= d["voltage_clamp_v"][0]
+    assert d["U_d"] < d["uncontrolled"]["U_d"]
+    assert png.stat().st_size > 10_000
+
+
+def test_simulate_cli_reports_singular_design(cli, tmp_path):
+    p = tmp_path / "sym.toml"
+    p.write_text("""
+[beam]
+width = 0.0125
+[[beam.segment]]
+length = 0.15
+thickness = 0.0021
+material = "steel"
+elements = 3
+[[support]]
+node = 1
+[[support]]
+node = 4
+[[actuator]]
+element = 2
+material = "PZT"
+thickness = 0.001
+[excitation]
+node = 2
+""")
+    proc = cli("simulate", str(p))
+    assert proc.returncode == 2 and "singular B_CC" in proc.stderr and "Traceback" not in proc.stderr
+    proc = cli("simulate", str(p), "--skip-singular", "--json", check=True)
+    assert json_load(proc.stdout)["skipped_windows"] == [[2], [4]]
+
+
+def json_load(s):
+    import json
+
+    return json.loads(s)
+
+
+def test_place_cli_json(cli):
+    d = json_load(cli("place", "steel-cantilever", "--actuators", "2", "--json", "--exhaustive", check=True).stdout)
+    assert d["elements"] == d["exhaustive"]["elements"] == [1, 3]
+    assert d["J"] > 0 and d["evaluations"] >= 3
+
+
+def test_study_tables_follow_the_papers_location_trend(tmp_path):
+    """Table 4's trend (element 1 best on all three indices, then 3 or 2) holds in our model;
+    the figures are off in this test (the study command draws them)."""
+    from controller import study
+
+    st = study.Study(None, figures=False)
+    t = st.location(False)
+    Uc = [r["U_c"] for r in t.rows]
+    UE = [r["U_E"] for r in t.rows]
+    assert Uc[0] < Uc[1] < Uc[2] and UE[0] < UE[1] < UE[2]
+    assert t.rows[0]["U_d"] == min(r["U_d"] for r in t.rows)
+    md = t.markdown()
+    assert "paper U_c" in md and "| 10.34 |" in md
