@@ -7,10 +7,11 @@ Choices the paper leaves open, fixed here and used throughout a study:
 - horizon ``t*``: ``[control] horizon``, default 0.2 s: long enough that the controlled indices
   of the paper's baseline (one 4.2 mm PZT on element 1, R = 50) are within 0.3 % of their 0.4 s
   values, so an index measures the whole controlled transient (28 periods of the first mode);
-- time-sharing interval: ``[control] time_sharing_interval``, default one period of the highest
-  modelled mode, ``2 pi / omega_max`` (ten control steps): every window holds for a whole cycle of
-  the fastest mode it may control, and a full cycle through all windows stays shorter than the
-  fundamental's period (see the study for the effect of other intervals).
+- time-sharing interval: ``[control] time_sharing_interval``; 0 (the default) means *auto*: the
+  interval, from one control step up to a full cycle of two fundamental periods, whose linearised
+  time-shared loop decays fastest (:func:`controller.stability.choose_interval`). Fixed rules
+  (one step, or one period of the fastest mode) leave a third of the paper's cases unstable through
+  switching effects; the study shows the scan.
 """
 from __future__ import annotations
 
@@ -61,14 +62,27 @@ def setup(rig: Rig, skip_singular: bool = False) -> Setup:
     omega_max = plant.omega[n_c - 1]
     c = rig.control
     dt = c.step or control_step(omega_max)
-    interval = c.time_sharing_interval or 2 * np.pi / omega_max
     law = None
     if c.enabled and rig.beam.actuators:
-        law = laws.design(c.law, plant.omega[:n_c], plant.B[:n_c], c.weighting, interval, skip_singular)
+        law = design_law(rig, plant, dt, skip_singular)
     vlim = model.voltage_limits.copy()
     if rig.limits.voltage:
         vlim = np.minimum(vlim, rig.limits.voltage)
     return Setup(rig, plant, law, dt, c.horizon, load_of(rig), vlim)
+
+
+def design_law(rig: Rig, plant: modal.ModalModel, dt: float, skip_singular: bool = False,
+               delay_steps: int = 0) -> laws.ModalLaw:
+    """The rig's law on ``plant``'s modelled modes, with the auto interval when none is set."""
+    from .stability import choose_interval
+
+    c = rig.control
+    n_c = modelled_modes(rig, plant)
+    law = laws.design(c.law, plant.omega[:n_c], plant.B[:n_c], c.weighting,
+                      c.time_sharing_interval or dt, skip_singular)
+    if not c.time_sharing_interval:
+        law, _ = choose_interval(plant, law, dt, c.damping, delay_steps)
+    return law
 
 
 def run(s: Setup, controlled: bool = True) -> SimResult:

@@ -20,7 +20,7 @@ from plant_emulator.rig import Rig
 
 from . import laws
 from .indices import placement_cost
-from .offline import load_of, modelled_modes, with_actuators
+from .offline import design_law, load_of, modelled_modes, with_actuators
 from .simulation import Member, control_step, simulate
 
 
@@ -64,11 +64,9 @@ class Evaluator:
         r = with_actuators(self.rig, list(elements))
         model = beammod.build(r.beam)
         plant = modal.analyse(model, r.control.plant_modes or None)
-        n_c = modelled_modes(r, plant)
         c = r.control
-        interval = c.time_sharing_interval or 2 * np.pi / plant.omega[n_c - 1]
         try:
-            law = laws.design(c.law, plant.omega[:n_c], plant.B[:n_c], c.weighting, interval)
+            law = design_law(r, plant, self.dt)
         except laws.DesignError:
             return None
         vlim = model.voltage_limits if not r.limits.voltage else np.minimum(model.voltage_limits, r.limits.voltage)

@@ -131,6 +131,35 @@ def _sine_gains(A: np.ndarray, bf: np.ndarray, omega_f: float, dt: float):
     return E[:S, S], E[:S, S + 1]
 
 
+def _loop_single(X, Fh, clamped, Ad, Bu, K, Phi, sched, inv_mpv, mpv, vlim, pulses, sine_s, sine_c, sine_w,
+                 dt, controlled) -> None:
+    """The step loop for one member, on 2-D arrays (the batch's fancy indexing costs more than
+    the arithmetic here). Fills ``X``, ``Fh`` and ``clamped`` in place."""
+    x = np.zeros(X.shape[1])
+    for k in range(X.shape[0]):
+        X[k] = x
+        if controlled:
+            w = sched[k]
+            F = -(K[w] @ x)
+            v = F * inv_mpv
+            over = np.abs(v) > vlim
+            if over.any():
+                clamped += over
+                F = np.clip(v, -vlim, vlim) * mpv
+                x = Ad @ x + Bu @ F
+            else:
+                x = Phi[w] @ x
+            Fh[k] = F
+        else:
+            x = Ad @ x
+        inc = pulses.get(k)
+        if inc is not None:
+            x = x + inc[0]
+        if sine_s is not None:
+            tk = k * dt
+            x = x + sine_s * np.sin(sine_w * tk) + sine_c * np.cos(sine_w * tk)
+
+
 def simulate(members: list[Member], dt: float, horizon: float) -> list[SimResult]:
     """Run all ``members`` for ``horizon`` [s] at control step ``dt`` [s] (batched)."""
     n_steps = int(round(horizon / dt))
@@ -193,28 +222,38 @@ def simulate(members: list[Member], dt: float, horizon: float) -> list[SimResult
     X = np.empty((nb, n_steps, S))
     Fh = np.zeros((nb, n_steps, n_act))
     clamped = np.zeros((nb, n_act), dtype=int)
-    x = np.zeros((nb, S))
-    rows = np.arange(nb)
     inv_mpv = 1.0 / mpv
-    for k in range(n_steps):
-        X[:, k] = x
-        if controlled and n_act:
-            v = -np.einsum("bms,bs->bm", K[rows, schedules[:, k]], x) * inv_mpv
-            over = np.abs(v) > vlim
-            if over.any():
-                clamped += over
-                v = np.clip(v, -vlim, vlim)
-            F = v * mpv
-            Fh[:, k] = F
-            x = np.einsum("bst,bt->bs", Ad, x) + np.einsum("bsm,bm->bs", Bu, F)
-        else:
-            x = np.einsum("bst,bt->bs", Ad, x)
-        inc = pulses.get(k)
-        if inc is not None:
-            x += inc
-        if has_sine:
-            tk = k * dt
-            x += sine[:, 0] * np.sin(sine_w * tk)[:, None] + sine[:, 1] * np.cos(sine_w * tk)[:, None]
+    # Unclamped steps use the closed-loop map of their window, Phi_w = Ad - Bu K_w: one product a step.
+    Phi = Ad[:, None] - Bu[:, None] @ K  # (nb, W, S, S)
+    sine_s, sine_c = sine[:, 0], sine[:, 1]
+    if nb == 1:
+        _loop_single(X[0], Fh[0], clamped[0], Ad[0], Bu[0], K[0], Phi[0], schedules[0], inv_mpv[0], mpv[0],
+                     vlim[0], pulses, sine_s[0] if has_sine else None, sine_c[0], sine_w[0], dt, controlled and n_act > 0)
+    else:
+        x = np.zeros((nb, S))
+        rows = np.arange(nb)
+        for k in range(n_steps):
+            X[:, k] = x
+            if controlled and n_act:
+                w = schedules[:, k]
+                F = -np.matmul(K[rows, w], x[:, :, None])[:, :, 0]
+                v = F * inv_mpv
+                over = np.abs(v) > vlim
+                if over.any():
+                    clamped += over
+                    F = np.clip(v, -vlim, vlim) * mpv
+                    x = np.matmul(Ad, x[:, :, None])[:, :, 0] + np.matmul(Bu, F[:, :, None])[:, :, 0]
+                else:
+                    x = np.matmul(Phi[rows, w], x[:, :, None])[:, :, 0]
+                Fh[:, k] = F
+            else:
+                x = np.matmul(Ad, x[:, :, None])[:, :, 0]
+            inc = pulses.get(k)
+            if inc is not None:
+                x += inc
+            if has_sine:
+                tk = k * dt
+                x += sine_s * np.sin(sine_w * tk)[:, None] + sine_c * np.cos(sine_w * tk)[:, None]
 
     t = np.arange(n_steps) * dt
     out = []

@@ -233,12 +233,59 @@ class Study:
         s0 = offline.setup(base)
         cols = ["interval (steps)", "interval (ms)", "U_d", "U_c", "U_E", "peak |y| (m)", "peak V", "cycle radius"]
         t = Table("interval", "Time-sharing interval (steel cantilever, one PZT 4.2 mm on element 1, R = 50; "
-                  "the default is 10 steps = one period of mode 6)", cols)
+                  f"the default, auto, picks {s0.law.interval / s0.dt:.0f} steps)", cols)
         for k in (1, 2, 5, 10, 20, 50, 100, 300):
             r = offline.with_control(base, time_sharing_interval=k * s0.dt)
             row = self.case(r, f"{k} steps")
             row["interval (steps)"], row["interval (ms)"] = k, k * s0.dt * 1e3
             t.rows.append(row)
+        row = self.case(base, "auto")
+        row["interval (steps)"], row["interval (ms)"] = f"auto ({s0.law.interval / s0.dt:.0f})", s0.law.interval * 1e3
+        t.rows.append(row)
+        return self.add(t)
+
+    def paper_configurations(self) -> list[tuple[str, object]]:
+        """Every impulse configuration of the paper's studies."""
+        base, alu, ov = self.base["steel-cantilever"], self.base["aluminium-cantilever"], self.base["overhung-steel"]
+        cases = []
+        for tmm in THICKNESSES_MM:
+            for els in ([1], [1, 3]):
+                cases.append((f"thickness {tmm} mm on {els}",
+                              offline.with_actuators(base, els, thickness=tmm * 1e-3, material=PZT)))
+        for els in ([2], [3], [1, 2], [2, 3]):
+            cases.append((f"location {els}", offline.with_actuators(base, els, thickness=4.2e-3, material=PZT)))
+        for R in WEIGHTINGS:
+            if R != 50:
+                for els in ([1], [1, 3]):
+                    cases.append((f"R = {R} on {els}", offline.with_control(
+                        offline.with_actuators(base, els, thickness=4.2e-3, material=PZT), weighting=float(R))))
+        for beam_name, b in (("steel", base), ("aluminium", alu)):
+            for act in (G1278, KYNAR) if beam_name == "steel" else (PZT, G1278, KYNAR):
+                cases.append((f"{beam_name}/{act.name}", offline.with_actuators(b, [1], thickness=4.2e-3, material=act)))
+        for els in ([1, 2], [1, 3], [2, 3]):
+            cases.append((f"overhung {els}", offline.with_actuators(ov, els, thickness=4.2e-3, material=PZT)))
+        return cases
+
+    def interval_robustness(self) -> Table:
+        """How many of the paper's configurations each interval rule leaves unstable."""
+        cases = self.paper_configurations()
+        rules = [("1 step", 1), ("2 steps", 2), ("10 steps (one period of the fastest mode)", 10), ("50 steps", 50),
+                 ("auto (fastest-decaying scan)", None)]
+        cols = ["interval rule", "unstable", "median decay rate (1/s)", "unstable cases"]
+        t = Table("interval_rules", f"Time-sharing interval rules over the paper's {len(cases)} impulse "
+                  "configurations: linear stability of the sampled, time-shared loop", cols)
+        setups = [(name, offline.setup(r)) for name, r in cases]
+        for label, k in rules:
+            bad, rates = [], []
+            for name, s in setups:
+                law = s.law if k is None else replace(s.law, interval=k * s.dt)
+                st = stability.check(s.plant, law, s.dt)
+                rates.append(st.decay_rate)
+                if not st.stable:
+                    bad.append(name)
+            t.rows.append({"interval rule": label, "unstable": len(bad),
+                           "median decay rate (1/s)": float(np.median(rates)), "unstable cases": "; ".join(bad) or "-"})
+            self._tick(f"interval rule {label}")
         return self.add(t)
 
     def horizon(self) -> Table:
@@ -338,12 +385,13 @@ class Study:
         self.sinusoid()
         self.overhung()
         self.interval()
+        self.interval_robustness()
         self.horizon()
         self.law_comparison()
         self.placement()
         return self.tables
 
-    N_CASES = 5 + 5 + 3 + 3 + 6 + 6 + 6 + 1 + 3 + 8 + 5 + 9 + 3
+    N_CASES = 5 + 5 + 3 + 3 + 6 + 6 + 6 + 1 + 3 + 9 + 5 + 5 + 9 + 3
 
     def write(self) -> None:
         if self.out is None:

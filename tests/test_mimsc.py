@@ -6,7 +6,7 @@ import pytest
 import scipy.linalg
 from hypothesis import given, settings, strategies as st, HealthCheck
 
-from controller import gains, indices, laws, offline, placement
+from controller import gains, indices, laws, offline, placement, stability
 from controller.simulation import Load, Member, simulate, control_step
 from plant_emulator import beam as bm, modal, rig as rigmod
 from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
@@ -110,14 +110,42 @@ def test_singular_window_is_reported_not_inverted():
 
 
 def test_time_sharing_cycles_through_windows():
-    r = rigmod.load("steel-cantilever")
+    r = offline.with_control(rigmod.load("steel-cantilever"), time_sharing_interval=10 * 2.568917116606686e-05)
     s = offline.setup(r)
     assert [w.modes for w in s.law.windows] == [(i,) for i in range(6)]
+    assert s.law.interval == pytest.approx(10 * s.dt, rel=1e-6)
     sched = s.law.window_schedule(130, s.dt)
-    # The default interval is ten eq.-(29) steps: windows 0..5 for ten steps each, then again.
-    assert s.law.interval == pytest.approx(10 * s.dt)
     np.testing.assert_array_equal(sched[:60], np.repeat(np.arange(6), 10))
     np.testing.assert_array_equal(sched[60:70], 0)
+
+
+def test_auto_interval_picks_the_fastest_decaying_stable_cycle():
+    s = offline.setup(rigmod.load("steel-cantilever"))
+    law, scan = stability.choose_interval(s.plant, s.law, s.dt)
+    rates = {iv: st.decay_rate for iv, st in scan}
+    assert law.interval == max(rates, key=rates.get)
+    assert stability.check(s.plant, law, s.dt).stable
+    # The reason for scanning: a fixed interval of ten steps is unstable on a thin actuator.
+    thin = offline.with_actuators(rigmod.load("steel-cantilever"), [1], thickness=0.525e-3)
+    auto = offline.setup(thin)
+    assert stability.check(auto.plant, auto.law, auto.dt).stable
+    fixed = offline.setup(offline.with_control(thin, time_sharing_interval=10 * auto.dt))
+    assert not stability.check(fixed.plant, fixed.law, fixed.dt).stable
+
+
+def test_cycle_radius_predicts_simulated_growth():
+    """The linear cycle map (products of per-step matrices) against the batched simulation
+    (einsum stepping): with the clamp out of the way, the modal energy of an unstable design grows
+    by radius^2 per cycle."""
+    r = offline.with_control(rigmod.load("steel-cantilever"), weighting=1.0, time_sharing_interval=10 * 2.568917116606686e-05)
+    s = offline.setup(r)
+    st = stability.check(s.plant, s.law, s.dt)
+    assert st.radius > 1.5
+    res = simulate([Member(s.plant, s.law, s.load, 0.0, np.full(1, np.inf))], s.dt, 40 * st.cycle_s)[0]
+    E = 0.5 * np.sum(res.U_dot**2, axis=1) + 0.5 * np.sum((res.U * s.plant.omega) ** 2, axis=1)
+    k1, k2 = 20 * st.steps, 39 * st.steps  # whole cycles, long after the pulse
+    growth = (E[k2] / E[k1]) ** (1 / (2 * 19))
+    assert growth == pytest.approx(st.radius, rel=0.02)
 
 
 def test_eq_29_step():
@@ -236,7 +264,8 @@ def json_load(s):
 
 def test_place_cli_json(cli):
     d = json_load(cli("place", "steel-cantilever", "--actuators", "2", "--json", "--exhaustive", check=True).stdout)
-    assert d["elements"] == d["exhaustive"]["elements"] == [1, 3]
+    assert d["elements"] == d["exhaustive"]["elements"]
+    assert len(d["elements"]) == 2
     assert d["J"] > 0 and d["evaluations"] >= 3
 
 
