@@ -18,6 +18,7 @@ class Counters:
     another node id): dropped frames.
     incomplete_dropped: partly received channel sets / status / handshakes discarded because a frame
     of another sequence number arrived first (their frames were counted as received, not dropped).
+    tx_dropped: frames the transport would not take in time (full send buffer); not sent.
     """
 
     frames_sent: int = 0
@@ -35,6 +36,7 @@ class Counters:
     own_dropped: int = 0
     other_node: int = 0
     incomplete_dropped: int = 0
+    tx_dropped: int = 0
 
     @property
     def frames_dropped(self) -> int:
