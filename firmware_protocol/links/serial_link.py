@@ -97,13 +97,14 @@ class FdStreamLink(StreamLink):
             return b""
         except OSError as exc:  # EIO: the other side of the pty is gone
             raise LinkClosed(f"{self.url}: {exc}") from exc
-        if not data:
-            raise LinkClosed(f"{self.url}: end of stream")
-        return data
+        return data  # b"" on a raw tty (VMIN=0) just means no bytes yet
 
     def _wait_read(self, timeout: float | None) -> bytes:
         if select.select((self._fd,), (), (), timeout)[0]:
-            return self._read_nowait()
+            data = self._read_nowait()
+            if not data:  # readable yet empty: hang-up (as pyserial's own read concludes)
+                raise LinkClosed(f"{self.url}: device reports readiness but returned no data")
+            return data
         return b""
 
     def _write(self, data: bytes) -> None:
