@@ -15,6 +15,7 @@ import sys
 COMMANDS: list[tuple[str, str]] = [
     ("modes", "controller.commands.modes"),
     ("rig", "controller.commands.rig"),
+    ("dbc", "controller.commands.dbc"),
 ]
 
 
