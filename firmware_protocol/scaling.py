@@ -74,9 +74,10 @@ class ChannelScales:
                 raise ValueError(f"full scale must be finite and > 0, got {fs!r}")
         self.output_fs = tuple(float(f) for f in output_fs)
         self.input_fs = tuple(float(f) for f in input_fs)
-        out = list(self.output_fs) + [self.default_output_fs] * (255 - len(self.output_fs))
-        inp = list(self.input_fs) + [self.default_input_fs] * (255 - len(self.input_fs))
-        self.out_gain = [Q15 / f for f in out]
-        self.out_step = [f / Q15 for f in out]
-        self.in_gain = [Q15 / f for f in inp]
-        self.in_step = [f / Q15 for f in inp]
+        pad_out = 255 - len(self.output_fs)
+        pad_in = 255 - len(self.input_fs)
+        do, di = self.default_output_fs, self.default_input_fs
+        self.out_gain = [Q15 / f for f in self.output_fs] + [Q15 / do] * pad_out
+        self.out_step = [f / Q15 for f in self.output_fs] + [do / Q15] * pad_out
+        self.in_gain = [Q15 / f for f in self.input_fs] + [Q15 / di] * pad_in
+        self.in_step = [f / Q15 for f in self.input_fs] + [di / Q15] * pad_in
