@@ -35,7 +35,8 @@ def test_c_matches_python_vectors(tmp_path):
     n = vector_count(text)
     assert n > 300
     assert run.returncode == 0, run.stdout
-    assert f"checked {n} vectors, 0 failures" in run.stdout
+    m = re.search(r"checked (\d+) vectors and (\d+) reassembled sets, (\d+) failures", run.stdout)
+    assert m and int(m[1]) == n and int(m[2]) > 20 and int(m[3]) == 0, run.stdout
 
 
 def test_c_driver_detects_a_corrupted_vector(tmp_path):

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_protocol import layout as L
 from firmware_protocol.can_codec import CanCodec
@@ -11,7 +13,35 @@ from firmware_protocol.messages import (Handshake, InputChannel, InputKind, Outp
 from firmware_protocol.scaling import ChannelScales
 from firmware_protocol.serial_codec import SerialCodec
 
-from protocol_helpers import pair
+
+KINDS = ("can", "canfd", "serial")
+PEER = {"controller": "amplifier", "amplifier": "controller"}
+
+
+def make_codec(kind: str, role: str, scales: ChannelScales | None = None, node: int = 1):
+    if kind == "serial":
+        return SerialCodec(role, node, scales=scales)
+    return CanCodec(role, node, fd=(kind == "canfd"), scales=scales)
+
+
+def transfer(kind: str, tx, rx, msg) -> list:
+    """Encode ``msg`` with ``tx``, decode every frame with ``rx``; the messages delivered."""
+    out = []
+    if kind == "serial":
+        out.extend(rx.feed(tx.encode(msg)))
+    else:
+        for frame in tx.encode(msg):
+            m = rx.decode(frame)
+            if m is not None:
+                out.append(m)
+    return out
+
+
+def pair(kind: str, sender_role: str, out_fs=(), in_fs=()):
+    """(sender, receiver) codecs that agree on the given full scales."""
+    tx = make_codec(kind, sender_role, ChannelScales(tuple(out_fs), tuple(in_fs)))
+    rx = make_codec(kind, PEER[sender_role], ChannelScales(tuple(out_fs), tuple(in_fs)))
+    return tx, rx
 
 
 def feed(rx, frames):
@@ -168,3 +198,39 @@ def test_serial_resynchronises_after_garbage_and_counts_by_kind():
     c = rx.counters
     assert c.oversize == 1 and c.truncated == 1 and c.bad_cobs >= 1
     assert c.bad_crc + c.bad_cobs == 3
+
+
+@settings(max_examples=200, deadline=None)
+@given(kind=st.sampled_from(["can", "canfd", "serial"]), role=st.sampled_from(["controller", "amplifier"]),
+       data=st.data())
+def test_random_loss_and_reordering_never_deliver_a_mixed_or_partial_set(kind, role, data):
+    """200 hypothesis examples: 2-5 channel sets (1-70 channels, distinct seq and values); frames are
+    dropped at random and the survivors shuffled. Every delivered set equals its clean decode exactly;
+    sets that lost a frame are never delivered."""
+    sizes = data.draw(st.lists(st.integers(1, 70), min_size=2, max_size=5))
+    tx, rx = pair(kind, role)
+    _, ref_rx = pair(kind, role)
+    msgs = []
+    for seq, n in enumerate(sizes):
+        vals = tuple(((seq * 131 + 7 * j) % 199 - 99) * (1.0 if role == "controller" else 1e-5) for j in range(n))
+        msgs.append(Setpoint(seq, vals) if role == "controller" else Sample(seq, 1000 + seq, vals))
+    ref = {m.seq: transfer(kind, tx, ref_rx, m)[0] for m in msgs}
+    frames = []
+    for m in msgs:
+        fs = tx.frames_of(m) if kind == "serial" else tx.encode(m)
+        frames += [(m.seq, f) for f in fs]
+    keep = data.draw(st.lists(st.booleans(), min_size=len(frames), max_size=len(frames)))
+    lost = {seq for (seq, _), k in zip(frames, keep) if not k}
+    survivors = data.draw(st.permutations([f for f, k in zip(frames, keep) if k]))
+    got = []
+    for _, f in survivors:
+        if kind == "serial":
+            got += rx.feed(f)
+        else:
+            m = rx.decode(f)
+            if m is not None:
+                got.append(m)
+    for m in got:
+        assert m.seq not in lost
+        assert m == ref[m.seq]
+    assert len({m.seq for m in got}) == len(got)

@@ -8,7 +8,7 @@
 #include "piezohil_proto.h"
 #include "piezohil_vectors.h"
 
-static unsigned failures, checked;
+static unsigned failures, checked, reassembled;
 
 #define CHECK(cond, what, i)                                                                   \
     do {                                                                                       \
@@ -166,6 +166,52 @@ static void check_serial(void) {
     }
 }
 
+/* Reassembly: the parts of each multi-frame set, in order and reversed, complete exactly at the last
+ * part with the vector's raw values; a part of another sequence number discards a partial set. */
+static void check_reassembly(void) {
+    unsigned i = 0, j, c;
+    while (i < PHV_SET_N) {
+        unsigned end = i + 1, pass;
+        const phv_set_t *v = &PHV_SET[i];
+        int is_sample = PHP_ID_FUNCTION(v->id) == PHP_FN_SAMPLE;
+        while (end < PHV_SET_N && PHV_SET[end].id == v->id && PHV_SET[end].seq == v->seq &&
+               PHV_SET[end].n == v->n && PHV_SET[end].first > PHV_SET[end - 1].first)
+            end++;
+        for (pass = 0; pass < 2; pass++) {
+            php_set_rx_t rx;
+            php_set_part_t p;
+            int done = 0;
+            php_set_rx_init(&rx, is_sample);
+            for (j = 0; j < end - i; j++) {
+                unsigned idx = pass == 0 ? i + j : end - 1 - j;
+                CHECK(done == 0, "reassembly early", idx);
+                php_set_part_decode(PHV_SET[idx].data, PHV_SET[idx].len, &p);
+                done = php_set_rx_add_part(&rx, &p);
+            }
+            if (is_sample) {
+                php_sample_time_t t;
+                CHECK(done == 0, "reassembly sample without time", i);
+                t.seq = v->seq; t.n = v->n; t.time_us = 1;
+                done = php_set_rx_add_time(&rx, &t);
+            }
+            CHECK(done == 1 && rx.incomplete_dropped == 0, "reassembly complete", i);
+            for (j = i; j < end; j++)
+                for (c = 0; c < PHV_SET[j].k; c++)
+                    CHECK(rx.raw[PHV_SET[j].first + c] == PHV_SET[j].raw[c], "reassembly values", j);
+            php_set_rx_done(&rx);
+            if (end - i > 1) { /* first part of this set, then a part of another seq: dropped */
+                php_set_part_decode(PHV_SET[i].data, PHV_SET[i].len, &p);
+                php_set_rx_add_part(&rx, &p);
+                p.seq = (uint16_t)(p.seq + 1);
+                CHECK(php_set_rx_add_part(&rx, &p) == (p.k == p.n) && rx.incomplete_dropped == 1,
+                      "reassembly mixed seq", i);
+            }
+        }
+        reassembled++;
+        i = end;
+    }
+}
+
 static void check_q15(void) {
     unsigned i;
     for (i = 0; i < PHV_Q15_N; i++) {
@@ -182,6 +228,8 @@ int main(void) {
     check_handshakes();
     check_serial();
     check_q15();
-    printf("checked %u vectors, %u failures (expected %u vectors)\n", checked, failures, (unsigned)PHV_TOTAL);
-    return failures == 0 && checked == PHV_TOTAL ? 0 : 1;
+    check_reassembly();
+    printf("checked %u vectors and %u reassembled sets, %u failures (expected %u vectors)\n",
+           checked, reassembled, failures, (unsigned)PHV_TOTAL);
+    return failures == 0 && checked == PHV_TOTAL && reassembled > 0 ? 0 : 1;
 }
