@@ -116,3 +116,25 @@ def test_auto_is_pty_without_vcan0():
         pytest.skip("vcan0 is up here: auto picks SocketCAN")
     with open_link("auto", role="amplifier") as link:
         assert link.url == "pty" and link.peer_url
+
+
+def test_serial_url_forms_and_our_query_keys():
+    with open_link("serial://loop://?node=2", role="controller") as link:
+        assert link.codec.node == 2
+        link.send(Setpoint(1, (1.0,)))
+        assert link.recv(0.05) is None and link.counters.own_dropped == 1
+    with open_link("pty", role="amplifier", node=3) as amp:
+        path = amp.peer_url[len("serial://"):]
+        with open_link(path, role="controller", node=3) as ctl:  # a bare device path works too
+            amp.send(Status(9))
+            assert ctl.recv(1.0) == Status(9)
+        with open_link(amp.peer_url + "?node=4", role="controller") as other:
+            amp.send(Status(10))
+            assert other.recv(0.2) is None and other.counters.other_node == 2
+
+
+def test_can_url_passes_bus_kwargs_and_fd():
+    with open_link("can://virtual/phkw?fd=true&node=5&receive_own_messages=false", role="controller") as link:
+        assert link.codec.fd and link.codec.node == 5 and link.codec.brs
+    with open_link("can://virtual/phkw2?fd=true&brs=false", role="controller") as link:
+        assert link.codec.fd and not link.codec.brs
