@@ -201,3 +201,15 @@ def test_encoder_refuses_misuse(kind):
         amp.encode(Setpoint(0, (0.0,)))
     with pytest.raises(ValueError):
         amp.encode(Handshake((OutputChannel(float("nan"), 1.0),), ()))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_numpy_arrays_and_scalars_encode(kind):
+    """The controller hands numpy arrays (float32 or float64) and numpy integer sequence numbers."""
+    np = pytest.importorskip("numpy")
+    tx, rx = pair(kind, "controller", out_fs=[100.0] * 3)
+    (m,) = transfer(kind, tx, rx, Setpoint(np.int64(70000), np.array([1.0, -250.0, np.nan], dtype=np.float32)))
+    assert m.seq == 70000 % 65536 and m.voltages == pytest.approx((1.0, -100.0, 0.0), abs=100 / 32767)
+    tx, rx = pair(kind, "amplifier", in_fs=[1e-3] * 4)
+    (m,) = transfer(kind, tx, rx, Sample(np.uint16(3), np.int64(2**33 + 5), np.linspace(-1e-3, 1e-3, 4)))
+    assert m.device_time_us == 5 and m.readings == pytest.approx(np.linspace(-1e-3, 1e-3, 4), abs=1e-3 / 32767)
