@@ -84,7 +84,7 @@ def test_loop_url_drops_own_frames():
         assert link.counters.own_dropped == 1 and link.counters.frames_received == 1
 
 
-def test_recv_timeout_and_poll_cost():
+def test_recv_timeout_waits_and_recv_zero_never_waits():
     with open_link("pty", role="amplifier") as amp, open_link(amp.peer_url, role="controller") as ctl:
         t = time.monotonic()
         assert ctl.recv(0.05) is None
@@ -92,7 +92,7 @@ def test_recv_timeout_and_poll_cost():
         t = time.monotonic()
         for _ in range(100):
             assert ctl.recv(0) is None
-        assert time.monotonic() - t < 0.5  # a poll never waits (generous bound: shared machine)
+        assert time.monotonic() - t < 0.5  # 100 polls: far below one 50 ms timeout each (not a speed test)
 
 
 def test_recv_all_drains_and_closed_peer_raises():
