@@ -18,6 +18,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("simulate", "controller.commands.simulate"),
     ("place", "controller.commands.place"),
     ("study", "controller.commands.study"),
+    ("dbc", "controller.commands.dbc"),
 ]
 
 
