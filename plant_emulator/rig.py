@@ -105,6 +105,34 @@ class Link:
     watchdog: float = 0.01
 
 
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """The ``[emulator]`` table: how the plant emulator's truth model and amplifier differ from
+    the design model. ``refine``: split every element into this many (>= 1). ``mass_matrix``:
+    "lumped" or "consistent" ("" = the beam's). ``damping``: modal damping ratio(s) in [0, 1),
+    one number for all modes or a list for modes 1.. (later modes take the last entry).
+    ``stiffness_error`` / ``mass_error``: relative errors (> -1) applied to K and M.
+    ``modes``: keep the lowest this many modes (0 = all). ``rate`` [Hz] of the emulator (0 = the
+    control rate). ``bandwidth`` [Hz]: amplifier -3 dB bandwidth (0 = unlimited). ``slew_rate``
+    [V/s] (negative = the ``[limits]`` one). ``heartbeat`` [Hz] of Status messages. ``stale`` [s]:
+    setpoints older than this on arrival are rejected (0 = the link watchdog). ``seed`` of the
+    sensor noise. ``output_full_scale`` [V] of setpoint scaling (0 = 1.25 x the clamp)."""
+
+    refine: int = 1
+    mass_matrix: str = ""
+    damping: tuple[float, ...] = (0.0,)
+    stiffness_error: float = 0.0
+    mass_error: float = 0.0
+    modes: int = 0
+    rate: float = 0.0
+    bandwidth: float = 0.0
+    slew_rate: float = -1.0
+    heartbeat: float = 50.0
+    stale: float = 0.0
+    seed: int = 0
+    output_full_scale: float = 0.0
+
+
 @dataclass
 class Rig:
     """A loaded, validated rig."""
@@ -120,6 +148,8 @@ class Rig:
     link: Link = field(default_factory=Link)
     emulator: dict = field(default_factory=dict)
     observer: dict = field(default_factory=dict)
+    #: the ``[emulator]`` table validated, defaults filled in (``emulator`` keeps it raw)
+    emulator_config: EmulatorConfig = field(default_factory=EmulatorConfig)
 
     @property
     def n_nodes(self) -> int:
@@ -403,9 +433,49 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
 
     spec = BeamSpec(width, tuple(segments), tuple(supports), tuple(actuators), mass_matrix)
     rig = Rig(rig_name, description, source, spec, tuple(sensors), excitation, control, limits, link,
-              emulator=r.table(doc, "emulator", "emulator"), observer=r.table(doc, "observer", "observer"))
+              emulator=r.table(doc, "emulator", "emulator"), observer=r.table(doc, "observer", "observer"),
+              emulator_config=_emulator_config(r, r.table(doc, "emulator", "emulator")))
     _check_restrained(rig, r)
     return rig
+
+
+def _emulator_config(r: _Reader, t: dict) -> EmulatorConfig:
+    """Validate the ``[emulator]`` table (see :class:`EmulatorConfig`)."""
+    p = "emulator"
+    r.no_unknown(t, set(EmulatorConfig.__dataclass_fields__), p)
+    d = EmulatorConfig()
+    damping = t.get("damping", 0.0)
+    ratios = damping if isinstance(damping, list) else [damping]
+    if not ratios:
+        raise r.fail(f"{p}.damping", "must be a number or a non-empty list of numbers")
+    zeta = []
+    for i, z in enumerate(ratios):
+        z = r.value({"damping": z}, "damping", p, float)
+        if not 0.0 <= z < 1.0:
+            where = f"{p}.damping" + (f"[{i + 1}]" if isinstance(damping, list) else "")
+            raise r.fail(where, f"modal damping ratio must be in [0, 1), got {z!r}")
+        zeta.append(z)
+    cfg = EmulatorConfig(
+        refine=r.value(t, "refine", p, int, d.refine, positive=True),
+        mass_matrix=r.value(t, "mass_matrix", p, str, d.mass_matrix, choices=("", "lumped", "consistent")),
+        damping=tuple(zeta),
+        stiffness_error=r.value(t, "stiffness_error", p, float, d.stiffness_error),
+        mass_error=r.value(t, "mass_error", p, float, d.mass_error),
+        modes=r.value(t, "modes", p, int, d.modes, nonneg=True),
+        rate=r.value(t, "rate", p, float, d.rate, nonneg=True),
+        bandwidth=r.value(t, "bandwidth", p, float, d.bandwidth, nonneg=True),
+        slew_rate=r.value(t, "slew_rate", p, float, d.slew_rate),
+        heartbeat=r.value(t, "heartbeat", p, float, d.heartbeat, positive=True),
+        stale=r.value(t, "stale", p, float, d.stale, nonneg=True),
+        seed=r.value(t, "seed", p, int, d.seed),
+        output_full_scale=r.value(t, "output_full_scale", p, float, d.output_full_scale, nonneg=True),
+    )
+    for key in ("stiffness_error", "mass_error"):
+        if not getattr(cfg, key) > -1.0:
+            raise r.fail(f"{p}.{key}", f"a relative error must be above -1, got {getattr(cfg, key)!r}")
+    if cfg.refine > 200:
+        raise r.fail(f"{p}.refine", f"at most 200, got {cfg.refine}")
+    return cfg
 
 
 def _check_restrained(rig: Rig, r: _Reader) -> None:
