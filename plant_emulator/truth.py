@@ -87,7 +87,10 @@ def build(rig: Rig, config: EmulatorConfig | None = None) -> TruthModel:
     t_rows = [dof_index((k - 1) * f + 1, "theta") for k in range(1, nodes + 1)]
     Y = mm.phi_full[y_rows, :].copy()
     Theta = mm.phi_full[t_rows, :].copy()
-    return TruthModel(rig, cfg, model, mm, mm.omega.copy(), zeta, mm.B_volts.copy(), Y.T.copy(), Y, Theta)
+    # refined() splits each actuator into ``f`` consecutive pieces driven by one voltage.
+    m = len(rig.beam.actuators)
+    Bv = mm.B_volts.reshape(n, m, f).sum(axis=2)
+    return TruthModel(rig, cfg, model, mm, mm.omega.copy(), zeta, Bv, Y.T.copy(), Y, Theta)
 
 
 def zoh_coefficients(omega: np.ndarray, zeta: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
