@@ -14,6 +14,7 @@ import sys
 # (subcommand, module that registers it). Keep sorted by the order a user meets them.
 COMMANDS: list[tuple[str, str]] = [
     ("modes", "controller.commands.modes"),
+    ("emulate", "controller.commands.emulate"),
     ("rig", "controller.commands.rig"),
 ]
 

@@ -97,6 +97,12 @@ class Safety:
         self.faults = 0
         self._safe()
 
+    def shutdown(self) -> None:
+        """The emulator is stopping: outputs to 0 V, ARMED -> IDLE (faults stay reported)."""
+        if self.state == ARMED:
+            self.state = IDLE
+        self._safe()
+
     def _safe(self) -> None:
         self.target = [0.0] * self.m
         self._pending = None

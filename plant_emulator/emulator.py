@@ -1,0 +1,335 @@
+"""The plant emulator: a bench piezo amplifier with its beam and sensors, serving a link.
+
+:class:`Emulator` is the device without a transport (truth model, sensors, amplifier, safety,
+excitation), advanced one fixed step at a time; :func:`serve` runs it in real time on a link.
+
+Each step ``k`` (device time ``t_k = k dt``):
+1. the sensors read the state ``x_k`` and a :class:`Sample` (``seq = k mod 2^16``,
+   ``device_time_us = round(t_k 1e6) mod 2^32``) goes out at once (lowest latency);
+2. received messages are drained: commands act in order, setpoints are validated and the newest
+   valid one wins (a controller answering sample ``k - 1`` is applied at ``t_k``: one sample of
+   delay, as a real amplifier sampled and driven on the same clock);
+3. the safety logic and the amplifier give the voltages held over ``[t_k, t_k+1)``, the
+   excitation the nodal forces, and the exact ZOH step gives ``x_k+1``;
+4. a Status heartbeat every ``1 / heartbeat`` s (and after every command).
+
+Until the controller is first heard the emulator repeats its handshake every 50 ms and sends
+nothing else, so a pty peer that connects late does not meet a backlog of stale samples.
+
+Real time: absolute deadlines on ``time.monotonic_ns``, sleep then spin; a step that starts
+a whole period or more late skips the missed steps (counted), never bursts: the beam still moves
+through them in one exact multi-step update with the inputs held.
+"""
+from __future__ import annotations
+
+import gc
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import excitation as exmod, truth as truthmod
+from .amplifier import Amplifier
+from .rig import EmulatorConfig, Rig
+from .safety import ARMED, STATE_NAMES, Safety
+from .sensors import SensorBank
+
+HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard
+HIST_BINS = 20000  #: 1 us bins of the lateness and compute histograms (last = overflow)
+
+
+def percentile_us(hist: np.ndarray, p: float) -> float | None:
+    """The ``p``-th percentile [us] of a 1 us-bin histogram (bin i = [i, i+1) us)."""
+    n = int(hist.sum())
+    if n == 0:
+        return None
+    rank = max(1, math.ceil(p / 100.0 * n))
+    return float(np.searchsorted(np.cumsum(hist), rank))
+
+
+@dataclass
+class Options:
+    """Run-time choices not in the rig: ``rate`` [Hz] (0 = ``[emulator].rate`` or the control
+    rate), ``schedule`` (run the rig's ``[excitation]`` from t = 0), ``spin`` [s] spent spinning
+    before each deadline instead of sleeping."""
+
+    rate: float = 0.0
+    schedule: bool = True
+    spin: float = 100e-6
+    log_modes: int = 12
+
+
+@dataclass
+class Stats:
+    steps: int = 0
+    missed: int = 0
+    late_hist: np.ndarray = field(default_factory=lambda: np.zeros(HIST_BINS, np.int64))
+    compute_hist: np.ndarray = field(default_factory=lambda: np.zeros(HIST_BINS, np.int64))
+    messages: int = 0
+    unknown_commands: int = 0
+    heartbeats: int = 0
+    handshakes: int = 0
+
+
+class Emulator:
+    """The device: built from a rig, stepped with :meth:`step` (or :meth:`step_with`)."""
+
+    def __init__(self, rig: Rig, options: Options | None = None, config: EmulatorConfig | None = None):
+        self.rig = rig
+        self.options = opt = options or Options()
+        self.config = cfg = config or rig.emulator_config
+        rate = opt.rate or cfg.rate or rig.control.rate
+        if not (rate > 0 and float(rate).is_integer() and rate <= 65535):
+            raise ValueError(f"the emulator rate must be a whole number of Hz in 1..65535, got {rate}")
+        self.rate = float(rate)
+        self.dt = 1.0 / self.rate
+        self.truth = truthmod.build(rig, cfg)
+        self.sensors = SensorBank(self.truth, seed=cfg.seed)
+        self.stepper = truthmod.Stepper(self.truth, self.dt, C=self.sensors.C)
+        self.m = self.truth.Bv.shape[1]
+        from .beam import build as build_beam
+
+        design = build_beam(rig.beam)
+        cap = rig.limits.voltage
+        self.clamp = [min(float(v), cap) if cap > 0 else float(v) for v in design.voltage_limits]
+        fs = cfg.output_full_scale
+        self.output_full_scale = [_f32(fs if fs > 0 else 1.25 * c) for c in self.clamp]
+        for c, f in zip(self.clamp, self.output_full_scale):
+            if f <= c:
+                raise ValueError(f"output_full_scale {f} V must exceed the clamp {c} V "
+                                 "(beyond-limit setpoints must be representable to be rejected)")
+        slew = cfg.slew_rate if cfg.slew_rate >= 0 else rig.limits.slew_rate
+        self.amplifier = Amplifier(self.clamp, self.dt, slew_rate=slew, bandwidth=cfg.bandwidth)
+        lsb = [f / 32767.0 for f in self.output_full_scale]
+        self.safety = Safety(self.clamp, rig.link.watchdog, cfg.stale or rig.link.watchdog, tolerance=lsb)
+        self.excitation = exmod.Excitation(self.truth.n_nodes, self.dt)
+        if opt.schedule:
+            src = exmod.from_rig(rig.excitation, rig.excitation_node, self.dt)
+            if src is not None:
+                self.excitation.add(src)
+        self.k = 0  # step index: device time t = k dt
+        self.force_total = 0.0  # sum of nodal forces held over the last step [N]
+        self.volts = [0.0] * self.m  # voltages held over the last step [V]
+        self.stats = Stats()
+        self.recorder = None  # optional truth_log.Recorder: .record(emulator) after each step
+        self._forces = np.zeros(self.truth.n_nodes)
+
+    @property
+    def t(self) -> float:
+        """Device time [s] of the current state."""
+        return self.k * self.dt
+
+    # ------------------------------------------------------------------ device behaviour
+    def readings(self) -> np.ndarray:
+        """ADC readings of the current state (an internal buffer)."""
+        return self.sensors.adc.convert(self.stepper.outputs)
+
+    def command(self, code: int, node: int = 0, amplitude: float = 0.0, frequency: float = 0.0,
+                duration: float = 0.0) -> bool:
+        """Act on a command (protocol ``CommandCode`` values); False if refused or unknown."""
+        s = self.safety
+        now = self.t
+        if code == 1:
+            return s.arm(now)
+        if code == 2:
+            s.disarm()
+        elif code == 3:
+            s.estop()
+        elif code == 4:
+            s.clear_fault()
+        elif code in (16, 17):  # IMPULSE, SINE
+            node = node or self.rig.excitation_node
+            if not 1 <= node <= self.truth.n_nodes:
+                self.stats.unknown_commands += 1
+                return False
+            if code == 16:
+                src = exmod.Impulse(node, amplitude, now, duration if duration > 0 else self.rig.excitation.duration)
+            else:
+                src = exmod.Sine(node, amplitude, now, duration if duration > 0 else math.inf, frequency)
+            self.excitation.add(src)
+        elif code == 18:  # STOP_EXCITATION
+            self.excitation.stop()
+        else:
+            self.stats.unknown_commands += 1
+            return False
+        if not s.armed:
+            self.amplifier.zero()
+        return True
+
+    def step(self) -> None:
+        """Advance one step from the current state: safety, amplifier, excitation, plant."""
+        s = self.safety
+        target = s.tick(self.k * self.dt)
+        amp = self.amplifier
+        if s.state == ARMED:
+            volts = amp.update(target)
+        else:
+            amp.zero()
+            volts = amp.output
+        st = self.stepper
+        self.force_total = self.excitation.forces(self.k * self.dt, self._forces)
+        st.set_inputs(volts, self._forces)
+        st.step()
+        self.volts = volts
+        self.k += 1
+        if self.recorder is not None:
+            self.recorder.record(self)
+
+    def skip(self, steps: int) -> None:
+        """Let ``steps`` steps pass unserved (the loop was late): the beam moves on exactly with
+        the inputs held, as the amplifier holds its output."""
+        if steps <= 0:
+            return
+        self.stepper.advance(steps)
+        self.k += steps
+        self.stats.missed += steps
+
+    def handshake(self):
+        from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
+
+        kinds = {"strain": InputKind.STRAIN, "displacement": InputKind.DISPLACEMENT}
+        return Handshake(
+            tuple(OutputChannel(f, c) for f, c in zip(self.output_full_scale, self.clamp)),
+            tuple(InputChannel(kinds[s.kind], _f32(s.full_scale)) for s in self.sensors.sensors),
+            rate_hz=int(self.rate), node_id=self.rig.link.node_id, seq=self.stats.handshakes & 0xFF)
+
+    def summary(self) -> dict:
+        st = self.stats
+        s = self.safety.summary()
+        return {
+            "steps": st.steps,
+            "missed_steps": st.missed,
+            "device_time_s": self.t,
+            "lateness_us": {"p50": percentile_us(st.late_hist, 50), "p99": percentile_us(st.late_hist, 99),
+                            "max": _hist_max(st.late_hist)},
+            "compute_us": {"p50": percentile_us(st.compute_hist, 50), "p99": percentile_us(st.compute_hist, 99),
+                           "max": _hist_max(st.compute_hist)},
+            **s,
+            "max_abs_voltage_v": self.amplifier.peak,
+            "clamp_v": self.clamp,
+            "excitations": self.excitation.started,
+            "adc_saturated": self.sensors.adc.saturated,
+            "messages_received": st.messages,
+            "unknown_commands": st.unknown_commands,
+            "heartbeats": st.heartbeats,
+        }
+
+
+def _f32(x: float) -> float:
+    """``x`` rounded to float32, as the handshake carries it (so both ends agree exactly)."""
+    return float(np.float32(x))
+
+
+def _hist_max(h: np.ndarray) -> float | None:
+    nz = np.flatnonzero(h)
+    return float(nz[-1]) if nz.size else None
+
+
+# ====================================================================== the real-time loop
+
+def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -> str:
+    """Serve ``link`` in real time until ``duration`` [s] of device time or ``stop()``; returns
+    why it ended ("duration", "stopped", "link_closed"). Outputs end at 0 V and disarmed."""
+    from firmware_protocol.links import LinkClosed
+    from firmware_protocol.messages import Command, Sample, Setpoint, Status
+
+    # A real amplifier drops frames the peer does not read; it never blocks its loop on them.
+    link.write_timeout = 0.0
+    st = emu.stats
+    period_ns = round(emu.dt * 1e9)
+    dt_us = emu.dt * 1e6
+    spin_ns = round(emu.options.spin * 1e9)
+    hb_every = max(1, round(emu.rate / emu.config.heartbeat))
+    hs_every = max(1, round(emu.rate * HANDSHAKE_REPEAT))
+    end_k = math.inf if duration == math.inf else round(duration * emu.rate)
+    safety = emu.safety
+    late_hist, comp_hist = st.late_hist, st.compute_hist
+    top = HIST_BINS - 1
+    heard = False
+    hb_seq = 0
+    reason = "duration"
+    send, recv_all = link.send, link.recv_all
+    mono, sleep, wall = time.monotonic_ns, time.sleep, time.time
+
+    def status() -> Status:
+        nonlocal hb_seq
+        hb_seq = (hb_seq + 1) & 0xFF
+        st.heartbeats += 1
+        return Status(hb_seq, safety.state, safety.faults, st.messages & 0xFFFF,
+                      link.counters.frames_dropped & 0xFFFF,
+                      (safety.rejected_total + sum(safety.commands_refused.values())) & 0xFFFF)
+
+    gc.collect()
+    gc.freeze()  # the set-up's objects never need scanning again: shorter collections
+    t0 = mono()
+    try:
+        send(emu.handshake())
+        st.handshakes += 1
+        while emu.k < end_k:
+            if stop():
+                reason = "stopped"
+                break
+            deadline = t0 + emu.k * period_ns
+            now = mono()
+            if deadline - now > spin_ns:
+                sleep((deadline - now - spin_ns) * 1e-9)
+            while mono() < deadline:
+                pass
+            start = mono()
+            late = start - deadline
+            if late >= period_ns:  # a whole period or more late: skip, do not burst
+                emu.skip(late // period_ns)
+                deadline = t0 + emu.k * period_ns
+                late = start - deadline
+            k = emu.k
+            # 1. sample of the current state, first
+            if heard:
+                send(Sample(k & 0xFFFF, round(k * dt_us) & 0xFFFFFFFF, tuple(emu.readings().tolist())))
+            elif k % hs_every == 0:
+                send(emu.handshake())
+                st.handshakes += 1
+            # 2. messages
+            msgs = recv_all()
+            if msgs:
+                heard = True
+                w = wall()
+                answer = False
+                for m in msgs:
+                    st.messages += 1
+                    tm = type(m)
+                    if tm is Setpoint:
+                        age = w - m.rx_time if m.rx_time is not None else 0.0
+                        safety.setpoint(m.seq, m.voltages, age)
+                    elif tm is Command:
+                        code = int(m.code)
+                        if code == 5:  # REQUEST_HANDSHAKE
+                            send(emu.handshake())
+                            st.handshakes += 1
+                        else:
+                            emu.command(code, m.node, m.amplitude, m.frequency, m.duration)
+                            answer = True
+                if answer:
+                    send(status())
+            # 3. the device advances
+            emu.step()
+            # 4. heartbeat
+            if heard and k % hb_every == 0:
+                send(status())
+            st.steps += 1
+            late_us = late // 1000
+            late_hist[late_us if late_us < top else top] += 1
+            c_us = (mono() - start) // 1000
+            comp_hist[c_us if c_us < top else top] += 1
+    except LinkClosed:
+        reason = "link_closed"
+    finally:
+        gc.unfreeze()
+        safety.shutdown()
+        emu.amplifier.zero()
+        if reason != "link_closed":
+            try:
+                send(status())  # tell the controller: IDLE, 0 V
+            except Exception:  # the link may be gone: nothing more to tell
+                pass
+    return reason

@@ -1,0 +1,227 @@
+"""The emulator as a second OS process on a pty; this process is the controller, opening the
+peer end with the protocol's serial link. No mocks, no timing assertions: waits are generous
+and only behaviour is checked (states, counts, values against closed forms)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_protocol.links import open_link
+from firmware_protocol.messages import Command, CommandCode, Handshake, InputKind, Sample, Setpoint, State, Status
+from plant_emulator import rig as rigmod, truth as truthmod
+from plant_emulator.sensors import output_matrix
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+       "PYTHONUNBUFFERED": "1"}
+RIG_TEXT = (ROOT / "plant_emulator" / "rigs" / "steel-cantilever.toml").read_text()
+WATCHDOG = 0.02
+
+
+class Emu:
+    """``piezohil emulate`` in a subprocess plus a controller link to it."""
+
+    def __init__(self, rig: str, *args: str):
+        self.proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", rig, "--link", "pty",
+                                      *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=ENV, cwd=ROOT)
+        line = self.proc.stdout.readline()
+        if not line:
+            raise AssertionError(f"emulator did not start: {self.proc.stderr.read()}")
+        self.ready = json.loads(line)
+        assert self.ready["event"] == "ready"
+        self.link = open_link(self.ready["peer_url"], role="controller")
+        self.status: Status | None = None
+        self.samples: list[Sample] = []
+        self.handshake = self.wait(Handshake, 5.0)
+        self.link.send(Status(1))  # be heard: samples and heartbeats start
+        self.seq = 0
+
+    def pump(self, seconds: float, until=None):
+        """Receive for up to ``seconds``, keeping the newest Status and every Sample."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.link.recv(0.01)
+            if m is None:
+                continue
+            if type(m) is Status:
+                self.status = m
+            elif type(m) is Sample:
+                self.samples.append(m)
+            if until is not None and until(m):
+                return m
+        return None
+
+    def wait(self, kind, seconds: float, pred=lambda m: True):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.link.recv(0.05)
+            if type(m) is Status:
+                self.status = m
+            elif type(m) is Sample:
+                self.samples.append(m)
+            if type(m) is kind and pred(m):
+                return m
+        raise AssertionError(f"no {kind.__name__} within {seconds} s (status {self.status})")
+
+    def command(self, code, **kw) -> Status:
+        self.link.send(Command(code, **kw))
+        return self.wait(Status, 2.0)
+
+    def stream(self, volts, seconds: float):
+        """Answer every sample with a setpoint (as a controller does) for ``seconds``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.link.recv(0.01)
+            if type(m) is Sample:
+                self.samples.append(m)
+                self.seq = (self.seq + 1) & 0xFFFF
+                self.link.send(Setpoint(self.seq, tuple(volts)))
+            elif type(m) is Status:
+                self.status = m
+
+    def finish(self) -> dict:
+        self.proc.send_signal(signal.SIGTERM)
+        out, err = self.proc.communicate(timeout=20)
+        self.link.close()
+        assert self.proc.returncode == 0, err
+        lines = [json.loads(x) for x in out.strip().splitlines()]
+        assert lines[-1]["event"] == "summary"
+        return lines[-1]
+
+
+@pytest.fixture
+def damped_rig(tmp_path):
+    p = tmp_path / "damped.toml"
+    p.write_text(RIG_TEXT.replace('[link]\nurl = "auto"', f'[link]\nurl = "pty"\nwatchdog = {WATCHDOG}')
+                 + "\n[emulator]\ndamping = 0.05\nrate = 2000.0\n")
+    return str(p)
+
+
+def test_handshake_samples_and_static_strain_under_voltage(damped_rig):
+    """Handshake as the rig says; a held 1000 V settles (5 % damping) to the static strains of
+    beam theory: element 1 hogs with curvature -Mf V / EI1, the others stay straight."""
+    emu = Emu(damped_rig, "--no-schedule")
+    try:
+        hs = emu.handshake
+        assert hs.rate_hz == 2000 and len(hs.outputs) == 1
+        assert hs.outputs[0].limit == pytest.approx(4200.0, abs=hs.outputs[0].full_scale / 65535)
+        assert hs.outputs[0].full_scale > 4200.0
+        assert [i.kind for i in hs.inputs] == [InputKind.STRAIN] * 3 + [InputKind.DISPLACEMENT]
+        emu.pump(0.2)
+        seqs = [s.seq for s in emu.samples]
+        assert len(seqs) > 50 and all(b > a for a, b in zip(seqs, seqs[1:]))
+        assert all(abs(s.readings[0]) < 1e-7 for s in emu.samples)  # at rest, 0 V: noise only
+        assert emu.command(CommandCode.ARM).state is State.ARMED
+        emu.samples.clear()
+        emu.stream([1000.0], 0.6)
+        assert emu.status.state is State.ARMED
+        late = np.array([s.readings for s in emu.samples[-100:]])
+    finally:
+        summary = emu.finish()
+    r = rigmod.load(damped_rig)
+    sec = truthmod.build(r).beam.sections[0]
+    kappa = -sec.moment_per_volt * 1000.0 / sec.rigidity
+    expect0 = sec.neutral_axis * kappa  # lower surface of the host
+    # Settled to 1 %: exp(-zeta w1 t) after 0.4 s is ~1e-7; tolerance = noise (1e-8) and ADC steps.
+    assert np.mean(late[:, 0]) == pytest.approx(expect0, rel=0.01)
+    assert np.abs(np.mean(late[:, 1:3], axis=0)).max() < 3e-8
+    L1, L = 0.05, 0.15
+    assert np.mean(late[:, 3]) == pytest.approx(kappa * L1**2 / 2 + kappa * L1 * (L - L1), rel=0.01)
+    assert summary["setpoints_accepted"] > 100 and summary["max_abs_voltage_v"] == pytest.approx(1000.0, abs=5250 / 32767)
+    assert summary["reason"] == "stopped" and summary["state"] == "IDLE"
+
+
+def test_arming_watchdog_and_rejections(damped_rig):
+    emu = Emu(damped_rig, "--no-schedule")
+    try:
+        # Not armed: setpoints are refused and the outputs stay at 0 V.
+        emu.stream([500.0], 0.1)
+        assert emu.status.state is State.IDLE and emu.status.rejected > 0
+        assert all(abs(s.readings[3]) < 1e-6 for s in emu.samples)
+        assert emu.command(CommandCode.ARM).state is State.ARMED
+        emu.stream([100.0], 0.1)
+        # Beyond the clamp (representable: full scale is 1.25 x clamp), then out of sequence, then stale seq.
+        emu.link.send(Setpoint(emu.seq + 1, (5000.0,)))
+        emu.link.send(Setpoint(emu.seq, (50.0,)))
+        emu.stream([100.0], 0.05)
+        # Silence: the watchdog trips within its time and reports the fault.
+        st = emu.wait(Status, 2.0, lambda m: m.state is State.FAULT)
+        assert st.faults & 0x08  # WATCHDOG
+        emu.stream([100.0], 0.05)  # refused while faulted
+        assert emu.command(CommandCode.ARM).state is State.FAULT  # arming refused until cleared
+        assert emu.command(CommandCode.CLEAR_FAULT).state is State.IDLE
+        assert emu.command(CommandCode.ARM).state is State.ARMED
+        emu.stream([0.0], 0.05)
+    finally:
+        summary = emu.finish()
+    rej = summary["setpoints_rejected"]
+    assert rej["beyond_limit"] == 1 and rej["out_of_sequence"] == 1
+    assert rej["not_armed"] > 0
+    assert summary["watchdog_trips"] == 1
+    assert summary["max_abs_voltage_v"] <= 4200.0 and summary["max_abs_voltage_v"] == pytest.approx(100.0, abs=5250 / 32767)
+
+
+def test_estop_latches_until_cleared(damped_rig):
+    emu = Emu(damped_rig, "--no-schedule")
+    try:
+        assert emu.command(CommandCode.ARM).state is State.ARMED
+        emu.stream([2000.0], 0.1)
+        st = emu.command(CommandCode.ESTOP)
+        assert st.state is State.ESTOP and st.faults & 0x20
+        emu.stream([2000.0], 0.1)  # ignored
+        assert emu.command(CommandCode.ARM).state is State.ESTOP
+        assert emu.command(CommandCode.DISARM).state is State.ESTOP
+        emu.samples.clear()
+        emu.pump(0.3)
+        # 0 V since the e-stop: the 5 %-damped beam has rung down towards rest (1000x below 2000 V's).
+        r = rigmod.load(damped_rig)
+        sec = truthmod.build(r).beam.sections[0]
+        at_2000 = abs(sec.neutral_axis * sec.moment_per_volt * 2000.0 / sec.rigidity)
+        assert max(abs(s.readings[0]) for s in emu.samples[-50:]) < 1e-2 * at_2000
+        assert emu.command(CommandCode.CLEAR_FAULT).state is State.IDLE
+        assert emu.command(CommandCode.ARM).state is State.ARMED
+    finally:
+        summary = emu.finish()
+    assert summary["estops"] == 1 and summary["setpoints_rejected"]["not_armed"] > 0
+
+
+def test_impulse_command_rings_the_tip_as_the_modes_say(tmp_path):
+    """IMPULSE 0.1 N for 1 ms at the tip of the undamped beam: the tip's peak deflection equals
+    the modal closed-form response's (ADC resolution 3e-8 m, noise 5e-8 m)."""
+    emu = Emu("steel-cantilever", "--no-schedule", "--rate", "5000")
+    try:
+        emu.pump(0.05)
+        emu.command(CommandCode.IMPULSE, node=4, amplitude=0.1, duration=0.001)
+        emu.samples.clear()
+        emu.pump(0.3)
+    finally:
+        summary = emu.finish()
+    tip = np.array([s.readings[3] for s in emu.samples])
+    T = truthmod.build(rigmod.load("steel-cantilever"))
+    t = np.arange(0, 0.25, 1e-5)
+    w, phi = T.omega, T.Y[3]
+    F, Tp = 0.1, 1e-3
+    # Rectangular pulse on an undamped mode: (phi F / w^2) [(1 - cos w t) - (1 - cos w (t - Tp)) H(t - Tp)].
+    resp = sum(phi[i] ** 2 * F / w[i] ** 2 * ((1 - np.cos(w[i] * t))
+               - np.where(t > Tp, 1 - np.cos(w[i] * (t - Tp)), 0.0)) for i in range(T.n_modes))
+    # Sampling at 5 kHz sees the peak of the dominant 138 Hz mode within cos(pi 138 / 5000) ~ 0.4 %.
+    assert np.max(np.abs(tip)) == pytest.approx(np.max(np.abs(resp)), rel=0.03)
+    assert summary["excitations"] == 1
+
+
+def test_bad_emulator_table_exits_2_naming_file_and_field(tmp_path, cli):
+    p = tmp_path / "bad.toml"
+    p.write_text(RIG_TEXT + "\n[emulator]\nrefine = -2\n")
+    r = cli("emulate", str(p), "--link", "pty", "--duration", "0.1")
+    assert r.returncode == 2
+    assert str(p) in r.stderr and "emulator.refine" in r.stderr
