@@ -36,6 +36,7 @@ from .safety import ARMED, STATE_NAMES, Safety
 from .sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard
+MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
 HIST_BINS = 20000  #: 1 us bins of the lateness and compute histograms (last = overflow)
 
 
@@ -178,12 +179,25 @@ class Emulator:
 
     def skip(self, steps: int) -> None:
         """Let ``steps`` steps pass unserved (the loop was late): the beam moves on exactly with
-        the inputs held, as the amplifier holds its output."""
+        the voltages held, as the amplifier holds its output. While a load is active the
+        skipped steps are computed one by one (no samples), so an impulse lands when it should;
+        otherwise in one exact multi-step update."""
         if steps <= 0:
             return
-        self.stepper.advance(steps)
-        self.k += steps
+        st = self.stepper
         self.stats.missed += steps
+        if self.excitation.sources and steps <= MAX_STEPPED_SKIP:
+            for _ in range(steps):
+                self.force_total = self.excitation.forces(self.k * self.dt, self._forces)
+                st.set_inputs(self.volts, self._forces)
+                st.step()
+                self.k += 1
+            return
+        # Loads averaged over the gap keep an impulse's impulse (see excitation), if not its timing.
+        self.force_total = self.excitation.forces(self.k * self.dt, self._forces, steps * self.dt)
+        st.set_inputs(self.volts, self._forces)
+        st.advance(steps)
+        self.k += steps
 
     def handshake(self):
         from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel

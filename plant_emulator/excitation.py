@@ -159,9 +159,10 @@ class Excitation:
         """Stop every source (STOP_EXCITATION)."""
         self.sources.clear()
 
-    def forces(self, t: float, out) -> float:
+    def forces(self, t: float, out, dt: float | None = None) -> float:
         """Write the forces [N] per node (0-based index = node - 1) to hold over ``[t, t + dt)``
-        into ``out``; returns their sum (for logging)."""
+        (default: one step) into ``out``; returns their sum (for logging)."""
+        dt = self.dt if dt is None else dt
         if not self.sources:
             if self._dirty:
                 for i in range(self.n_nodes):
@@ -173,10 +174,10 @@ class Excitation:
         total = 0.0
         keep = []
         for s in self.sources:
-            f = s.force(t, self.dt)
+            f = s.force(t, dt)
             out[s.node - 1] += f
             total += f
-            if not s.finished(t + self.dt):
+            if not s.finished(t + dt):
                 keep.append(s)
         self.sources = keep
         self._dirty = True

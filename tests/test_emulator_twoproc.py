@@ -126,6 +126,7 @@ def test_handshake_samples_and_static_strain_under_voltage(damped_rig):
         emu.stream([1000.0], 0.6)
         assert emu.status.state is State.ARMED
         late = np.array([s.readings for s in emu.samples[-100:]])
+        assert emu.command(CommandCode.DISARM).state is State.IDLE
     finally:
         summary = emu.finish()
     r = rigmod.load(damped_rig)
@@ -215,7 +216,7 @@ def test_impulse_command_rings_the_tip_as_the_modes_say(tmp_path):
     resp = sum(phi[i] ** 2 * F / w[i] ** 2 * ((1 - np.cos(w[i] * t))
                - np.where(t > Tp, 1 - np.cos(w[i] * (t - Tp)), 0.0)) for i in range(T.n_modes))
     # Sampling at 5 kHz sees the peak of the dominant 138 Hz mode within cos(pi 138 / 5000) ~ 0.4 %.
-    assert np.max(np.abs(tip)) == pytest.approx(np.max(np.abs(resp)), rel=0.03)
+    assert np.max(np.abs(tip)) == pytest.approx(np.max(np.abs(resp)), rel=0.03), summary
     assert summary["excitations"] == 1
 
 
