@@ -122,8 +122,8 @@ class Emulator:
         return self.k * self.dt
 
     # ------------------------------------------------------------------ device behaviour
-    def readings(self) -> np.ndarray:
-        """ADC readings of the current state (an internal buffer)."""
+    def readings(self) -> list[float]:
+        """ADC readings of the current state."""
         return self.sensors.adc.convert(self.stepper.outputs)
 
     def command(self, code: int, node: int = 0, amplitude: float = 0.0, frequency: float = 0.0,
@@ -230,6 +230,38 @@ class Emulator:
         }
 
 
+def realtime(priority: int | None = 50, cpu: int | None = None, lock: bool = True) -> dict:
+    """Ask for real-time treatment: SCHED_FIFO at ``priority`` (None: leave the policy),
+    pinning to ``cpu`` and locked memory. Each is tried on its own and reported as granted
+    (True) or why not."""
+    import ctypes
+    import os
+
+    got: dict = {}
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            got["sched_fifo"] = priority
+        except (OSError, AttributeError) as exc:
+            got["sched_fifo"] = f"refused: {exc}"
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            got["cpu"] = cpu
+        except (OSError, ValueError) as exc:
+            got["cpu"] = f"refused: {exc}"
+    if lock:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            MCL_CURRENT, MCL_FUTURE = 1, 2
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+            got["mlockall"] = True
+        except (OSError, AttributeError) as exc:
+            got["mlockall"] = f"refused: {exc}"
+    return got
+
+
 def _f32(x: float) -> float:
     """``x`` rounded to float32, as the handshake carries it (so both ends agree exactly)."""
     return float(np.float32(x))
@@ -299,7 +331,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
             k = emu.k
             # 1. sample of the current state, first
             if heard:
-                send(Sample(k & 0xFFFF, round(k * dt_us) & 0xFFFFFFFF, tuple(emu.readings().tolist())))
+                send(Sample(k & 0xFFFF, round(k * dt_us) & 0xFFFFFFFF, tuple(emu.readings())))
             elif k % hs_every == 0:
                 send(emu.handshake())
                 st.handshakes += 1

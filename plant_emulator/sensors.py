@@ -50,55 +50,77 @@ def output_matrix(truth: TruthModel, sensors: tuple[Sensor, ...]) -> np.ndarray:
 
 
 class ADC:
-    """Noise, quantisation and saturation of ``p`` channels (arrays in the readings' units)."""
+    """Noise, quantisation and saturation of ``p`` channels (in the readings' units).
+
+    A rig has a handful of sensors, for which plain floats beat numpy's per-call overhead
+    several times over; wide banks (more than ``VECTOR_MIN`` channels) use numpy."""
+
+    VECTOR_MIN = 16
 
     def __init__(self, noise, resolution, full_scale, seed: int = 0):
         self.noise = np.asarray(noise, float)
         self.resolution = np.asarray(resolution, float)
         self.full_scale = np.asarray(full_scale, float)
         self.p = len(self.full_scale)
-        self._quantise = bool(np.any(self.resolution > 0))
-        # Channels without a declared resolution (0) pass unrounded.
-        self._step = np.where(self.resolution > 0, self.resolution, 1.0)
-        self._inv_step = 1.0 / self._step
-        self._rounded = self.resolution > 0
-        self._all_rounded = bool(np.all(self._rounded))
-        self._tmp = np.zeros(self.p)
         self._noisy = bool(np.any(self.noise > 0))
         self._rng = np.random.default_rng(seed)
-        self._block = np.zeros((NOISE_BLOCK, self.p))
         self._row = NOISE_BLOCK
+        self._block: list | np.ndarray = []
         self.saturated = 0  # count of saturated channel readings
-        self._out = np.zeros(self.p)
+        # Channels without a declared resolution (0) pass unrounded.
+        self._res = [float(r) for r in self.resolution]
+        self._inv = [1.0 / r if r > 0 else 0.0 for r in self._res]
+        self._fs = [float(f) for f in self.full_scale]
+        self._vector = self.p > self.VECTOR_MIN
+        self._rounded = self.resolution > 0
+        self._step = np.where(self._rounded, self.resolution, 1.0)
 
     def _refill(self) -> None:
-        self._block = self._rng.standard_normal((NOISE_BLOCK, self.p)) * self.noise
+        block = self._rng.standard_normal((NOISE_BLOCK, self.p)) * self.noise
+        self._block = block if self._vector else block.tolist()
         self._row = 0
 
-    def convert(self, true: np.ndarray) -> np.ndarray:
-        """Readings of the true values ``true`` (p,); returns an internal buffer (copy to keep)."""
-        out = self._out
+    def convert(self, true) -> list[float]:
+        """Readings of the true values ``true`` (p,) as a list of floats."""
+        if self._vector:
+            return self._convert_vector(np.asarray(true, float))
+        x = true.tolist() if isinstance(true, np.ndarray) else list(true)
         if self._noisy:
             if self._row >= NOISE_BLOCK:
                 self._refill()
-            np.add(true, self._block[self._row], out=out)
+            row = self._block[self._row]
             self._row += 1
         else:
-            out[:] = true
-        if self._quantise:
-            q = self._tmp
-            np.multiply(out, self._inv_step, out=q)
-            np.rint(q, out=q)
-            q *= self._step
-            if self._all_rounded:
-                out[:] = q
-            else:
-                np.copyto(out, q, where=self._rounded)
+            row = None
+        res, inv, fs = self._res, self._inv, self._fs
+        for i in range(self.p):
+            v = x[i] + row[i] if row is not None else x[i]
+            if inv[i]:
+                v = round(v * inv[i]) * res[i]
+            f = fs[i]
+            if v > f:
+                v = f
+                self.saturated += 1
+            elif v < -f:
+                v = -f
+                self.saturated += 1
+            x[i] = v
+        return x
+
+    def _convert_vector(self, true: np.ndarray) -> list[float]:
+        out = true.copy()
+        if self._noisy:
+            if self._row >= NOISE_BLOCK:
+                self._refill()
+            out += self._block[self._row]
+            self._row += 1
+        q = np.rint(out / self._step) * self._step
+        np.copyto(out, q, where=self._rounded)
         over = np.abs(out) > self.full_scale
         if over.any():
             self.saturated += int(over.sum())
             np.clip(out, -self.full_scale, self.full_scale, out=out)
-        return out
+        return out.tolist()
 
 
 class SensorBank:
@@ -114,6 +136,6 @@ class SensorBank:
     def kinds(self) -> tuple[str, ...]:
         return tuple(s.kind for s in self.sensors)
 
-    def read(self, q: np.ndarray) -> np.ndarray:
+    def read(self, q: np.ndarray) -> list[float]:
         """ADC readings for modal displacements ``q``."""
         return self.adc.convert(self.C @ q)

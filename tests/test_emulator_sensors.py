@@ -98,14 +98,17 @@ def test_displacement_sensor_reads_nodal_deflection():
     assert np.allclose(got, full[0::2], rtol=0, atol=1e-15)
 
 
-def test_adc_quantises_and_saturates():
+@pytest.mark.parametrize("wide", [False, True])
+def test_adc_quantises_and_saturates(wide, monkeypatch):
+    if wide:  # the numpy path for wide sensor banks must read the same
+        monkeypatch.setattr(ADC, "VECTOR_MIN", 0)
     adc = ADC([0.0, 0.0, 0.0], [1e-3, 0.0, 0.25], [1.0, 1.0, 2.0])
     x = np.array([0.12345, 0.12345, 0.3])
-    out = adc.convert(x).copy()
+    out = adc.convert(x)
     assert out[0] == pytest.approx(0.123, abs=1e-15)
     assert out[1] == 0.12345  # no declared resolution: unrounded
     assert out[2] == 0.25
-    out = adc.convert(np.array([3.0, -7.0, -2.6])).copy()
+    out = adc.convert(np.array([3.0, -7.0, -2.6]))
     assert list(out) == [1.0, -1.0, -2.0] and adc.saturated == 3
     rng = np.random.default_rng(1)
     xs = rng.uniform(-0.9, 0.9, 2000)
@@ -113,9 +116,12 @@ def test_adc_quantises_and_saturates():
     assert max(abs(e) for e in errs) <= 0.5e-3 + 1e-15  # round to nearest step
 
 
-def test_adc_noise_has_the_declared_rms():
+@pytest.mark.parametrize("wide", [False, True])
+def test_adc_noise_has_the_declared_rms(wide, monkeypatch):
+    if wide:
+        monkeypatch.setattr(ADC, "VECTOR_MIN", 0)
     adc = ADC([1e-3, 2e-3], [0.0, 0.0], [1.0, 1.0], seed=7)
-    vals = np.array([adc.convert(np.zeros(2)).copy() for _ in range(20000)])
+    vals = np.array([adc.convert(np.zeros(2)) for _ in range(20000)])
     # Sample std of 20000 Gaussian draws: relative standard error 1/sqrt(2 N) = 0.5 %; 3 % is 6 sigma.
     assert np.std(vals, axis=0) == pytest.approx([1e-3, 2e-3], rel=0.03)
     assert np.abs(np.mean(vals, axis=0)).max() < 6 * 2e-3 / np.sqrt(20000)

@@ -27,6 +27,10 @@ def register(sub) -> None:
                    help="do not run the rig's [excitation] at start; only excite on command")
     p.add_argument("--spin-us", type=float, default=100.0, metavar="US",
                    help="spin this long before each deadline instead of sleeping (default 100)")
+    p.add_argument("--realtime", action="store_true",
+                   help="ask for SCHED_FIFO, locked memory (and --cpu pinning); reported in the ready line")
+    p.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority with --realtime (default 50)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write the ground truth to this .rrd")
     p.add_argument("--recording-id", default=None, metavar="ID",
                    help="rerun recording id (share the controller's); without --rrd, stream to a viewer")
@@ -63,6 +67,11 @@ def run(args) -> int:
         log = TruthLog(emu, rrd=args.rrd, recording_id=args.recording_id, url=args.rerun_url)
         emu.recorder = log.recorder
         log.start()
+    granted = None
+    if args.realtime or args.cpu is not None:
+        from plant_emulator.emulator import realtime
+
+        granted = realtime(args.priority if args.realtime else None, args.cpu, lock=args.realtime)
     stopping = []
 
     def on_signal(signum, _frame):
@@ -72,7 +81,7 @@ def run(args) -> int:
     ready = {"event": "ready", "rig": r.name, "link": link.url or url, "peer_url": link.peer_url,
              "rate_hz": emu.rate, "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
              "outputs": len(emu.clamp), "inputs": len(emu.sensors.sensors), "clamp_v": emu.clamp,
-             "pid": __import__("os").getpid(), "rrd": args.rrd, "recording_id": args.recording_id}
+             "pid": __import__("os").getpid(), "rrd": args.rrd, "recording_id": args.recording_id, "realtime": granted}
     print(json.dumps(ready), flush=True)
     code = 0
     try:
