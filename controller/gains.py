@@ -44,3 +44,24 @@ def damping_ratio(omega: np.ndarray, R: float) -> np.ndarray:
     kp, kv = feedback_rows(omega, R)
     w = np.asarray(omega, float)
     return kv / (2 * np.sqrt(w**2 + kp))
+
+
+def discrete_feedback_rows(omega: np.ndarray, R: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The sampled-data counterpart of :func:`feedback_rows`: per mode, the LQR gains of the
+    zero-order-hold model of ``u'' + w^2 u = f`` at step ``dt`` [s] for the same cost
+    ``int (w^2 (w^2 u^2 + u'^2) + R f^2) dt`` (weights times ``dt``, the usual first-order
+    discretisation of the cost). As ``dt -> 0`` they tend to the paper's gains; at a few samples
+    per period they keep the damping the continuous gains would lose to the hold."""
+    import scipy.linalg
+
+    from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+
+    w = np.asarray(omega, float)
+    kp, kv = np.empty_like(w), np.empty_like(w)
+    for i, wi in enumerate(w):
+        Ad, Bd = zoh(modal_state_matrix(np.array([wi])), modal_input_matrix(np.array([[1.0]])), dt)
+        Q = wi**2 * np.diag([wi**2, 1.0]) * dt
+        P = scipy.linalg.solve_discrete_are(Ad, Bd, Q, np.array([[R * dt]]))
+        k = np.linalg.solve(R * dt + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+        kp[i], kv[i] = k[0, 0], k[0, 1]
+    return kp, kv

@@ -101,10 +101,12 @@ def _windows_for(law: str, n: int, m: int) -> list[tuple[int, ...]]:
 
 
 def design(law: str, omega: np.ndarray, B: np.ndarray, R: float, interval: float,
-           skip_singular: bool = False) -> ModalLaw:
+           skip_singular: bool = False, rows: tuple[np.ndarray, np.ndarray] | None = None) -> ModalLaw:
     """Design ``law`` for modes ``omega`` [rad/s] (n,), modal inputs ``B`` (n, m), weighting ``R``
     and time-sharing ``interval`` [s]. Raises :class:`DesignError` on a singular window unless
-    ``skip_singular`` (then the window is left out of the cycle and listed in ``skipped``)."""
+    ``skip_singular`` (then the window is left out of the cycle and listed in ``skipped``).
+    ``rows`` overrides the modal gains ``(kp, kv)`` of ``f = -(kp u + kv u')`` (e.g. the sampled
+    counterparts of :func:`controller.gains.discrete_feedback_rows`)."""
     omega = np.asarray(omega, float)
     B = np.asarray(B, float)
     n, m = B.shape
@@ -112,7 +114,7 @@ def design(law: str, omega: np.ndarray, B: np.ndarray, R: float, interval: float
         raise DesignError("the rig has no actuators: nothing to control with")
     if law != "pinv" and m > n:
         raise DesignError(f"{m} actuators but only {n} modelled modes: use law 'pinv' or model more modes")
-    kp, kv = feedback_rows(omega, R)
+    kp, kv = feedback_rows(omega, R) if rows is None else (np.asarray(rows[0]), np.asarray(rows[1]))
     scale = np.linalg.norm(B, 2) or 1.0
     windows, skipped = [], []
     for modes in _windows_for(law, n, m):

@@ -100,12 +100,16 @@ class Limits:
 
 @dataclass(frozen=True)
 class Link:
-    """How controller and amplifier talk: a link URL (see firmware_protocol) and node id."""
+    """How controller and amplifier talk: a link URL (see firmware_protocol) and node id.
+    ``loss_periods``: loop periods without a sample before the controller declares the link lost
+    and stops (250 = 50 ms at 5 kHz). ``watchdog`` [s]: the amplifier drives 0 V and faults when no
+    valid setpoint arrives within it. Both defaults suit a shared, non-real-time host; tighten them
+    on a real-time one."""
 
     url: str = "auto"
     node_id: int = 1
-    loss_periods: int = 20
-    watchdog: float = 0.01
+    loss_periods: int = 250
+    watchdog: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,23 @@ class EmulatorConfig:
     output_full_scale: float = 0.0
 
 
+@dataclass(frozen=True)
+class ObserverConfig:
+    """The ``[observer]`` table of the runtime controller's modal Kalman filter. ``modes``: modes
+    the observer models (0 = every design mode below half the loop rate; at least the controlled
+    ones). ``control_modes``: modes the runtime law controls (0 = those below a fifth of the loop
+    rate, at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
+    [N/sqrt(kg) per sqrt(Hz)] on each mode. ``measurement_noise``: RMS sensor noise in the
+    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "discrete"
+    (LQR of the sampled modal model, default) or "continuous" (the paper's eqs. 22-23 as they are)."""
+
+    modes: int = 0
+    control_modes: int = 0
+    process_noise: float = 1e-4
+    measurement_noise: float = 0.0
+    gains: str = "discrete"
+
+
 @dataclass
 class Rig:
     """A loaded, validated rig."""
@@ -151,6 +172,10 @@ class Rig:
     link: Link = field(default_factory=Link)
     emulator: dict = field(default_factory=dict)
     observer: dict = field(default_factory=dict)
+
+    @property
+    def observer_config(self) -> ObserverConfig:
+        return _observer_config(_Reader(self.source), self.observer)
     #: the ``[emulator]`` table validated, defaults filled in (``emulator`` keeps it raw)
     emulator_config: EmulatorConfig = field(default_factory=EmulatorConfig)
 
@@ -441,8 +466,22 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     rig = Rig(rig_name, description, source, spec, tuple(sensors), excitation, control, limits, link,
               emulator=r.table(doc, "emulator", "emulator"), observer=r.table(doc, "observer", "observer"),
               emulator_config=_emulator_config(r, r.table(doc, "emulator", "emulator")))
+    _observer_config(r, rig.observer)  # validate now: a bad [observer] fails at load, not at design
     _check_restrained(rig, r)
     return rig
+
+
+def _observer_config(r: _Reader, t: dict) -> ObserverConfig:
+    p = "observer"
+    r.no_unknown(t, set(ObserverConfig.__dataclass_fields__), p)
+    d = ObserverConfig()
+    return ObserverConfig(
+        modes=r.value(t, "modes", p, int, d.modes, nonneg=True),
+        control_modes=r.value(t, "control_modes", p, int, d.control_modes, nonneg=True),
+        process_noise=r.value(t, "process_noise", p, float, d.process_noise, positive=True),
+        measurement_noise=r.value(t, "measurement_noise", p, float, d.measurement_noise, nonneg=True),
+        gains=r.value(t, "gains", p, str, d.gains, choices=("discrete", "continuous")),
+    )
 
 
 def _emulator_config(r: _Reader, t: dict) -> EmulatorConfig:

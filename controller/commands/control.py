@@ -1,0 +1,126 @@
+"""``piezohil control RIG --link URL``: the real-time controller against an amplifier (or the
+emulator). RIG is a rig (designed on the spot) or a design file from ``piezohil design``.
+
+Exit codes: 0 when the run ended by its duration or Ctrl-C/SIGTERM; 3 when it ended on a fault
+(link loss, amplifier fault, law error); 2 on a usage, rig, design or handshake error. Every way
+out sends 0 V and DISARM first.
+"""
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("control", help="run the real-time controller on a link")
+    p.add_argument("rig", help="rig file, built-in rig name, or a design file (.npz) from `piezohil design`")
+    p.add_argument("--link", required=True, metavar="URL",
+                   help="link URL: serial:///dev/pts/N (an emulator's pty), can://socketcan/vcan0, ...")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate when designing from a rig")
+    p.add_argument("--duration", type=float, default=math.inf, metavar="S", help="stop after S seconds")
+    p.add_argument("--rrd", metavar="FILE", help="save the log to this .rrd")
+    p.add_argument("--spawn-viewer", action="store_true", help="open the rerun viewer and stream to it")
+    p.add_argument("--recording-id", metavar="ID", help="rerun recording id (share the emulator's)")
+    p.add_argument("--impulse", type=float, default=None, metavar="N",
+                   help="ask the emulator for an impulse of N newtons at the rig's excitation node on start")
+    p.add_argument("--no-control", action="store_true", help="arm and estimate but command 0 V")
+    p.add_argument("--force", action="store_true", help="arm even when the stability check fails")
+    p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
+    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def load_design(ref: str, rate: float | None):
+    """A RuntimeDesign from a design file or a rig."""
+    from pathlib import Path
+
+    from controller import runtime_design as rd
+
+    p = Path(ref)
+    if p.suffix == ".npz" or (p.is_file() and p.read_bytes()[:2] == b"PK"):
+        return rd.RuntimeDesign.load(p)
+    from plant_emulator import rig as rigmod
+
+    return rd.build(rigmod.load(ref), rate)
+
+
+def stability_problem(d) -> str | None:
+    st = d.meta.get("stability", {})
+    for which in ("design", "truth"):
+        s = st.get(which)
+        if s is not None and not s.get("stable", False):
+            return (f"the closed loop is unstable on the {which} model (cycle radius {s['radius']:.6f}"
+                    + (f", controlled modes {s['controlled_radius']:.4f}" if "controlled_radius" in s else "") + ")")
+    return None
+
+
+def run(args) -> int:
+    from controller import runtime
+    from controller.cli import UsageError
+    from controller.runtime_design import DesignFileError
+    from firmware_protocol.links import open_link
+    from firmware_protocol.messages import CommandCode
+
+    try:
+        d = load_design(args.rig, args.rate)
+    except DesignFileError as exc:
+        raise UsageError(str(exc)) from None
+    problem = stability_problem(d)
+    if problem and not args.force:
+        raise UsageError(f"refusing to arm: {problem}; change R, the modes or the rate, or pass --force")
+    if args.duration <= 0:
+        raise UsageError("--duration must be positive")
+    try:
+        link = open_link(args.link, role="controller", node=int(d.meta.get("node_id", 1)))
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"cannot open link {args.link!r}: {exc}") from None
+    log = None
+    if args.rrd or args.spawn_viewer:
+        from controller.rerun_log import RingLog
+
+        log = RingLog(d.n_inputs, d.n_states, d.n_outputs, rrd=args.rrd, spawn=args.spawn_viewer,
+                      recording_id=args.recording_id,
+                      sensor_names=[f"{k} {p}" for k, p in zip(d.meta["sensor_kinds"], d.meta["sensor_places"])],
+                      output_names=[f"actuator on element {e}" for e in d.meta["actuator_elements"]])
+    granted = None
+    if args.realtime or args.cpu is not None:
+        from plant_emulator.realtime import realtime
+
+        granted = realtime(50 if args.realtime else None, args.cpu, lock=args.realtime)
+    ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control))
+    stopping: list[int] = []
+    old = {s: signal.signal(s, lambda n, f: stopping.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            ctl.connect()
+        except runtime.ControlError as exc:
+            ctl.safe_stop()
+            raise UsageError(str(exc)) from None
+        on_start = None
+        if args.impulse:
+            ex = d.meta["excitation"]
+            on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex["node"], amplitude=args.impulse,  # noqa: E731
+                                           duration=ex["duration"])
+        ctl.run(stop=lambda: bool(stopping), on_start=on_start)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        logged = log.close() if log is not None else None
+        link.close()
+    out = ctl.summary()
+    out["realtime"] = granted
+    out["log"] = logged
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        lat, comp = out["lateness_us"], out["compute_us"]
+        print(f"control: {out['reason']} after {out['cycles']} cycles ({out['missed_cycles']} missed, "
+              f"{out['stale_cycles']} without a new sample); lateness p50/p99/max {lat['p50']}/{lat['p99']}/{lat['max']} us; "
+              f"compute p50/p99 {comp['p50']}/{comp['p99']} us; busy p50 {out['busy_us']['p50']} us; "
+              f"clamped {out['clamped_samples']}; max sent {out['max_sent_v']:.1f} V of {max(out['clamp_v']):.0f} V")
+        for f in out["faults"]:
+            print(f"  fault: {f}", file=sys.stderr)
+    return 3 if out["fault"] else 0

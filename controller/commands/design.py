@@ -1,0 +1,52 @@
+"""``piezohil design RIG -o FILE``: the runtime design (gains, windows, observer, clamps), saved."""
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("design", help="build the runtime controller's arrays from a rig and save them")
+    p.add_argument("rig", help="rig file (TOML) or built-in rig name")
+    p.add_argument("-o", "--output", required=True, metavar="FILE", help="design file to write (.npz)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default [control] rate)")
+    p.add_argument("--json", action="store_true", help="print the design's summary as JSON")
+    p.set_defaults(func=run)
+
+
+def describe(meta: dict) -> list[str]:
+    st = meta["stability"]["design"]
+    lines = [
+        f"{meta['rig']}: {meta['law']} at {meta['rate_hz']:g} Hz, R = {meta['weighting']:g} ({meta['gains']} gains)",
+        f"  controlled modes {meta['control_modes']}, observer modes {meta['observer_modes']} "
+        f"(of {meta['design_modes']}): " + ", ".join(f"{f:.1f}" for f in meta["frequencies_hz"]) + " Hz",
+        f"  windows {meta['windows']}, interval {meta['interval_steps']} step(s) = {meta['interval_s'] * 1e3:.3f} ms",
+        f"  closed loop on the design model (observer, law, one-sample delay, time sharing): radius "
+        f"{st['radius']:.6f}, controlled modes {st['controlled_radius']:.4f} per {st['cycle_s'] * 1e3:.2f} ms "
+        f"cycle -> {'STABLE' if st['stable'] else 'UNSTABLE'}",
+    ]
+    if "truth" in meta["stability"]:
+        t = meta["stability"]["truth"]
+        lines.append(f"  on the emulator's truth model ({t['modes']} modes): radius {t['radius']:.6f} -> "
+                     f"{'stable' if t['stable'] else 'UNSTABLE'}")
+    poles = meta["observer_poles"]["continuous"]
+    slow = sorted(poles, key=lambda p: abs(complex(*p)))[:6:2]
+    lines.append("  observer poles (slowest): " + ", ".join(
+        f"{abs(complex(*p)) / 6.283185:.0f} Hz zeta {-p[0] / max(abs(complex(*p)), 1e-12):.2f}" for p in slow))
+    lines.append("  clamps [V]: " + ", ".join(f"{c:.0f}" for c in meta["clamp_v"]))
+    return lines
+
+
+def run(args) -> int:
+    from controller import runtime_design as rd
+    from plant_emulator import rig as rigmod
+
+    r = rigmod.load(args.rig)
+    d = rd.build(r, args.rate)
+    d.meta["clamp_v"] = d.clamp.tolist()
+    d.save(args.output)
+    if args.json:
+        print(json.dumps({**d.meta, "file": args.output}, indent=2))
+    else:
+        print("\n".join(describe(d.meta)))
+        print(f"  written to {args.output}")
+    return 0

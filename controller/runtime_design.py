@@ -1,0 +1,332 @@
+"""The runtime design: everything the fixed-rate loop needs, as plain arrays, built from a rig and
+saved to a file, so that a bench deployment loads it without the FE code.
+
+At loop rate ``1/dt`` the design holds
+- the observer's discrete modal model ``x+ = A x + B v`` (``x = [U, U']`` of ``n_o`` modes, ``v``
+  the applied voltages [V]) and its sensor matrix ``y = C x`` (strain [m/m], displacement [m]);
+- the steady-state Kalman gain ``L`` of the measurement update ``x <- x + L (y - C x)``;
+- one law matrix per time-sharing window, ``v = -K[w] x`` in volts on the observer's state, and
+  the interval in loop steps;
+- the clamps [V] (the smaller of each actuator's depolarisation/strength limit and the rig's
+  ``[limits] voltage``), the sensor kinds and full scales the amplifier must report;
+- the closed-loop stability of plant + observer + law + one-sample delay + time sharing.
+
+Timing model, matching the amplifier/emulator: sample ``y_k`` is taken at ``t_k``; the voltage
+held over ``[t_k, t_k+1]`` is the one commanded after ``y_k-1``. So after ``y_k`` the loop updates,
+predicts ``x_k+1`` with that voltage and commands ``v_k+1 = -K x_k+1`` for the next interval: the
+one-sample delay is compensated by prediction.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+from plant_emulator import truth as truthmod
+from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+from plant_emulator.rig import EmulatorConfig, Rig
+from plant_emulator.sensors import output_matrix
+
+from . import gains, laws
+
+FORMAT = "piezohil-design"
+VERSION = 1
+
+
+class DesignFileError(ValueError):
+    """A design file that cannot be used: names the file and what is wrong."""
+
+
+@dataclass
+class RuntimeDesign:
+    """Arrays of the runtime controller (see the module docstring). ``meta`` is JSON-ready."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    L: np.ndarray
+    K: np.ndarray  # (W, m, S) volts per state
+    clamp: np.ndarray  # (m,) V
+    interval_steps: int
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return float(self.meta["dt"])
+
+    @property
+    def n_windows(self) -> int:
+        return self.K.shape[0]
+
+    @property
+    def n_states(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def n_outputs(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.C.shape[0]
+
+    def window_at(self, k: int) -> int:
+        """Time-sharing window of loop step ``k``."""
+        return (k // self.interval_steps) % self.n_windows
+
+    # ------------------------------------------------------------------ file
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        meta = json.dumps({"format": FORMAT, "version": VERSION, **self.meta})
+        with open(path, "wb") as fh:
+            np.savez(fh, A=self.A, B=self.B, C=self.C, L=self.L, K=self.K, clamp=self.clamp,
+                     interval_steps=np.array(self.interval_steps), meta=np.frombuffer(meta.encode(), np.uint8))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "RuntimeDesign":
+        """Load and validate a design file; :class:`DesignFileError` on any problem."""
+        path = Path(path)
+
+        def bad(problem: str) -> DesignFileError:
+            return DesignFileError(f"{path}: {problem}")
+
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise bad("no such file") from None
+        except Exception as exc:  # zip/npy format errors of every kind
+            raise bad(f"not a piezohil design file ({type(exc).__name__}: {exc})") from None
+        need = {"A", "B", "C", "L", "K", "clamp", "interval_steps", "meta"}
+        if missing := sorted(need - set(arrays)):
+            raise bad(f"missing array(s) {', '.join(missing)}")
+        try:
+            meta = json.loads(arrays["meta"].tobytes().decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise bad(f"metadata is not JSON ({exc})") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise bad("metadata is not a piezohil design")
+        if meta.get("version") != VERSION:
+            raise bad(f"design format version {meta.get('version')!r}, this piezohil reads {VERSION}")
+        A, B, C, L, K, clamp = (np.asarray(arrays[k]) for k in ("A", "B", "C", "L", "K", "clamp"))
+        for name, a in (("A", A), ("B", B), ("C", C), ("L", L), ("K", K), ("clamp", clamp)):
+            if a.dtype.kind != "f" or not np.all(np.isfinite(a)):
+                raise bad(f"array {name} must be finite floats")
+        S = A.shape[0] if A.ndim == 2 else -1
+        ok = (A.ndim == 2 and A.shape == (S, S) and B.ndim == 2 and B.shape[0] == S and C.ndim == 2
+              and C.shape[1] == S and L.shape == (S, C.shape[0]) and K.ndim == 3 and K.shape[1:] == (B.shape[1], S)
+              and clamp.shape == (B.shape[1],))
+        if not ok:
+            raise bad("array shapes are inconsistent")
+        if np.any(clamp <= 0):
+            raise bad("clamps must be positive")
+        iv = int(arrays["interval_steps"])
+        if iv < 1:
+            raise bad("interval_steps must be at least 1")
+        for key in ("dt", "sensor_kinds", "sensor_full_scale"):
+            if key not in meta:
+                raise bad(f"metadata lacks {key!r}")
+        if not (isinstance(meta["dt"], (int, float)) and meta["dt"] > 0):
+            raise bad("dt must be positive")
+        if len(meta["sensor_kinds"]) != C.shape[0]:
+            raise bad("sensor list does not match C")
+        return cls(A.astype(float), B.astype(float), C.astype(float), L.astype(float), K.astype(float),
+                   clamp.astype(float), iv, meta)
+
+
+# ---------------------------------------------------------------------- building
+
+def _modal_dss(omega: np.ndarray, Bv: np.ndarray, dt: float, zeta=0.0) -> tuple[np.ndarray, np.ndarray]:
+    return zoh(modal_state_matrix(omega, zeta), modal_input_matrix(Bv), dt)
+
+
+def kalman_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, Rn: np.ndarray) -> np.ndarray:
+    """Steady-state Kalman filter gain ``L = P C^T (C P C^T + Rn)^-1`` of the measurement update,
+    with ``P`` the predicted covariance from the discrete Riccati equation."""
+    P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, Rn)
+    return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
+
+
+def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int) -> np.ndarray:
+    """One loop step of plant (``Ap, Bp, Cp``) + observer + law of window ``w`` + delay, on the
+    state ``[x_plant, x_hat_pred, v_held]`` (clamp inactive)."""
+    A, B, C, L, K = d.A, d.B, d.C, d.L, d.K[w]
+    n, S, m = Ap.shape[0], A.shape[0], B.shape[1]
+    ALC = A @ L @ Cp
+    AIL = A @ (np.eye(S) - L @ C)
+    M = np.zeros((n + S + m, n + S + m))
+    M[:n, :n], M[:n, n + S:] = Ap, Bp
+    M[n:n + S, :n], M[n:n + S, n:n + S], M[n:n + S, n + S:] = ALC, AIL, B
+    M[n + S:, :n], M[n + S:, n:n + S], M[n + S:, n + S:] = -K @ ALC, -K @ AIL, -K @ B
+    return M
+
+
+def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None) -> float:
+    """Spectral radius of one full time-sharing cycle of the sampled closed loop."""
+    iv = d.interval_steps if interval_steps is None else interval_steps
+    maps = [closed_loop_step(Ap, Bp, Cp, d, w) for w in range(d.n_windows)]
+    P = np.eye(maps[0].shape[0])
+    for M in maps:
+        P = np.linalg.matrix_power(M, iv if d.n_windows > 1 else 1) @ P
+    return float(np.max(np.abs(np.linalg.eigvals(P))))
+
+
+def plant_matrices(truth, dt: float, sensors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discrete ``(Ap, Bp, Cp)`` of a truth/design model at ``dt`` with the rig's sensors."""
+    Ap, Bp = _modal_dss(truth.omega, truth.Bv, dt, truth.zeta)
+    Cu = output_matrix(truth, sensors)
+    Cp = np.hstack([Cu, np.zeros_like(Cu)])
+    return Ap, Bp, Cp
+
+
+def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
+    """Modes below a fifth of the loop rate (at least five samples a period), at least ``m``."""
+    n = int(np.sum(omega / (2 * np.pi) < rate / 5))
+    return max(n, m, 1)
+
+
+def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
+          interval_steps: int | None = None) -> RuntimeDesign:
+    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``)."""
+    rate = float(rate or rig.control.rate)
+    dt = 1.0 / rate
+    if not rig.beam.actuators:
+        raise laws.DesignError("the rig has no actuators")
+    if not rig.sensors:
+        raise laws.DesignError("the rig has no sensors: the observer needs at least one [[sensor]]")
+    ob = rig.observer_config
+    design = truthmod.build(rig, EmulatorConfig())  # the design model, in the rig's numbering
+    m = design.Bv.shape[1]
+    n_all = design.n_modes
+    n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
+    n_c = min(n_c, n_all)
+    n_o = ob.modes or int(np.sum(design.omega / (2 * np.pi) < rate / 2))
+    n_o = min(max(n_o, n_c), n_all)
+    if rig.control.law != "pinv" and m > n_c:
+        raise laws.DesignError(f"{m} actuators but only {n_c} controlled modes at {rate:g} Hz: "
+                               "raise [observer] control_modes or the loop rate")
+    omega_o = design.omega[:n_o]
+    Bv = design.Bv[:n_o]
+    A, B = _modal_dss(omega_o, Bv, dt)
+    Cu = output_matrix(design, rig.sensors)[:, :n_o]
+    C = np.hstack([Cu, np.zeros_like(Cu)])
+
+    # Kalman: white modal-force disturbance of intensity q on every mode, sampled; sensor noise.
+    q = ob.process_noise
+    G = np.vstack([np.zeros((n_o, n_o)), np.eye(n_o)])
+    Q = q**2 * dt * (G @ G.T)
+    # A whisper of noise on the displacement states keeps the Riccati pencil well conditioned.
+    Q[:n_o, :n_o] += np.diag((q**2 * dt) * (dt * omega_o) ** 2 * 1e-3 + 1e-300)
+    if ob.measurement_noise:
+        rn = np.full(len(rig.sensors), ob.measurement_noise**2)
+    else:
+        rn = np.array([s.noise**2 + s.resolution**2 / 12 for s in rig.sensors])
+        rn = np.where(rn > 0, rn, (1e-6 * np.array([s.full_scale for s in rig.sensors])) ** 2)
+    L = kalman_gain(A, C, Q, np.diag(rn))
+
+    # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
+    R = rig.control.weighting
+    rows = (gains.discrete_feedback_rows(design.omega[:n_c], R, dt) if ob.gains == "discrete"
+            else gains.feedback_rows(design.omega[:n_c], R))
+    Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
+    law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, rows=rows)
+    mpv = _mpv(rig)
+    W = len(law.windows)
+    K = np.zeros((W, m, 2 * n_o))
+    for i, win in enumerate(law.windows):
+        Kv = win.K / mpv[:, None]  # moments -> volts
+        K[i, :, :n_c] = Kv[:, :n_c]
+        K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
+    from plant_emulator.beam import build as build_beam
+
+    vlim = build_beam(rig.beam).voltage_limits.astype(float)
+    if rig.limits.voltage:
+        vlim = np.minimum(vlim, rig.limits.voltage)
+
+    meta = {
+        "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,
+        "weighting": R, "gains": ob.gains, "control_modes": n_c, "observer_modes": n_o,
+        "design_modes": n_all, "windows": [[k + 1 for k in w.modes] for w in law.windows],
+        "window_condition": [w.condition for w in law.windows],
+        "frequencies_hz": (design.omega[:n_o] / (2 * np.pi)).tolist(),
+        "actuator_elements": [a.element for a in rig.beam.actuators],
+        "moment_per_volt": mpv.tolist(),
+        "sensor_kinds": [s.kind for s in rig.sensors],
+        "sensor_full_scale": [s.full_scale for s in rig.sensors],
+        "sensor_places": [s.element if s.kind == "strain" else s.node for s in rig.sensors],
+        "process_noise": q, "measurement_noise": rn.tolist(),
+        "node_id": rig.link.node_id, "loss_periods": rig.link.loss_periods,
+        "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
+                       "duration": rig.excitation.duration},
+    }
+    d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
+
+    # Interval: among whole-step intervals whose loop on the whole design plant has no growing
+    # mode, the one whose controlled modes decay fastest. (Modes the law never controls stay
+    # undamped in the design model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.)
+    Ap, Bp, Cp = plant_matrices(design, dt, rig.sensors)
+    ctl = _truncated(design, n_c)
+    Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
+    cycle = lambda c: c * W * dt  # noqa: E731
+    if W == 1:
+        best = 1
+    elif interval_steps:
+        best = int(interval_steps)
+    else:
+        top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
+        cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
+        scan = {}
+        for c in cands:
+            c = int(c)
+            rc = closed_loop_radius(Ac, Bc, Cc, d, c)
+            ra = closed_loop_radius(Ap, Bp, Cp, d, c)
+            scan[c] = (ra, rc, -np.log(max(rc, 1e-300)) / cycle(c))
+        ok = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
+        best = max(ok, key=lambda c: scan[c][2])
+        d.meta["interval_scan"] = {str(c): {"radius": v[0], "controlled_radius": v[1], "decay_rate": v[2]}
+                                   for c, v in scan.items()}
+    d.interval_steps = best
+    d.meta["interval_steps"] = best
+    d.meta["interval_s"] = best * dt
+    d.meta["stability"] = {"design": _stability(Ap, Bp, Cp, Ac, Bc, Cc, d, cycle(best))}
+    if check_truth and rig.emulator:
+        truth = truthmod.build(rig)
+        At, Bt, Ct = plant_matrices(truth, dt, rig.sensors)
+        rt = closed_loop_radius(At, Bt, Ct, d)
+        d.meta["stability"]["truth"] = {"radius": rt, "stable": bool(rt <= 1 + GROWTH_TOL), "modes": truth.n_modes}
+    obs = np.linalg.eigvals(A @ (np.eye(2 * n_o) - L @ C))
+    d.meta["observer_poles"] = {
+        "discrete_abs": sorted(np.abs(obs).tolist()),
+        "continuous": [[float(z.real), float(z.imag)] for z in np.log(obs.astype(complex)) / dt],
+    }
+    return d
+
+
+#: A radius above 1 + this is a growing mode (the design model's uncontrolled modes sit at 1).
+GROWTH_TOL = 1e-9
+
+
+def _truncated(truth, n: int):
+    """The first ``n`` modes of a truth/design model."""
+    return replace(truth, omega=truth.omega[:n], zeta=truth.zeta[:n], Bv=truth.Bv[:n], Bn=truth.Bn[:n],
+                   Y=truth.Y[:, :n], Theta=truth.Theta[:, :n],
+                   modal=replace(truth.modal, omega=truth.modal.omega[:n], phi=truth.modal.phi[:, :n],
+                                 phi_full=truth.modal.phi_full[:, :n], B=truth.modal.B[:n]))
+
+
+def _stability(Ap, Bp, Cp, Ac, Bc, Cc, d: RuntimeDesign, cycle_s: float) -> dict:
+    ra = closed_loop_radius(Ap, Bp, Cp, d)
+    rc = closed_loop_radius(Ac, Bc, Cc, d)
+    return {"radius": ra, "controlled_radius": rc, "cycle_s": cycle_s,
+            "controlled_decay_rate": -np.log(max(rc, 1e-300)) / cycle_s,
+            "stable": bool(ra <= 1 + GROWTH_TOL and rc < 1)}
+
+
+def _mpv(rig: Rig) -> np.ndarray:
+    from plant_emulator.beam import build as build_beam
+
+    return build_beam(rig.beam).moment_per_volt.astype(float)
