@@ -24,7 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
        "PYTHONUNBUFFERED": "1"}
 RIG_TEXT = (ROOT / "plant_emulator" / "rigs" / "steel-cantilever.toml").read_text()
-WATCHDOG = 0.02
+# Long enough that this test process, on a shared 2-core VM that stalls for tens of ms at times,
+# never trips it while streaming; short enough that a deliberate silence does within the waits.
+WATCHDOG = 0.25
 
 
 class Emu:
@@ -43,8 +45,13 @@ class Emu:
         self.status: Status | None = None
         self.samples: list[Sample] = []
         self.handshake = self.wait(Handshake, 5.0)
-        self.link.send(Status(1))  # be heard: samples and heartbeats start
+        self.sent = 0
+        self.send(Status(1))  # be heard: samples and heartbeats start
         self.seq = 0
+
+    def send(self, msg) -> None:
+        self.link.send(msg)
+        self.sent += 1
 
     def pump(self, seconds: float, until=None):
         """Receive for up to ``seconds``, keeping the newest Status and every Sample."""
@@ -74,8 +81,9 @@ class Emu:
         raise AssertionError(f"no {kind.__name__} within {seconds} s (status {self.status})")
 
     def command(self, code, **kw) -> Status:
-        self.link.send(Command(code, **kw))
-        return self.wait(Status, 2.0)
+        """Send a command; the first Status that counts it as received (rx_ok) answers it."""
+        self.send(Command(code, **kw))
+        return self.wait(Status, 2.0, lambda m: m.rx_ok == self.sent & 0xFFFF)
 
     def stream(self, volts, seconds: float):
         """Answer every sample with a setpoint (as a controller does) for ``seconds``."""
@@ -85,7 +93,7 @@ class Emu:
             if type(m) is Sample:
                 self.samples.append(m)
                 self.seq = (self.seq + 1) & 0xFFFF
-                self.link.send(Setpoint(self.seq, tuple(volts)))
+                self.send(Setpoint(self.seq, tuple(volts)))
             elif type(m) is Status:
                 self.status = m
 
@@ -152,9 +160,11 @@ def test_arming_watchdog_and_rejections(damped_rig):
         assert emu.command(CommandCode.ARM).state is State.ARMED
         emu.stream([100.0], 0.1)
         # Beyond the clamp (representable: full scale is 1.25 x clamp), then out of sequence, then stale seq.
-        emu.link.send(Setpoint(emu.seq + 1, (5000.0,)))
-        emu.link.send(Setpoint(emu.seq, (50.0,)))
+        assert emu.status.state is State.ARMED
+        emu.send(Setpoint(emu.seq + 1, (5000.0,)))
+        emu.send(Setpoint(emu.seq, (50.0,)))
         emu.stream([100.0], 0.05)
+        assert emu.status.state is State.ARMED
         # Silence: the watchdog trips within its time and reports the fault.
         st = emu.wait(Status, 2.0, lambda m: m.state is State.FAULT)
         assert st.faults & 0x08  # WATCHDOG
