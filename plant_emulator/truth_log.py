@@ -1,0 +1,162 @@
+"""Ground truth to rerun, never from the real-time loop.
+
+The loop calls :meth:`Recorder.record` once per step: a few array copies into a preallocated
+ring buffer, no allocation, no rerun call. A :class:`TruthLog` thread wakes every
+``period`` s, takes the rows written since, and sends them as columns (``rr.send_columns``) on
+the timeline ``t`` (duration: device time in seconds, the controller's timeline too).
+
+Entities (all under ``/plant``; ``[unit]``):
+- ``/plant/y``: true deflection at every rig node [m] (one series per node, "node 1".. "node N")
+- ``/plant/modal/q``, ``/plant/modal/qdot``: truth-model modal coordinates and their rates, the
+  lowest ``log_modes`` modes [sqrt(kg) m, sqrt(kg) m/s] (the truth model's modes: with a refined
+  or perturbed truth they are not the design model's)
+- ``/plant/voltage/applied``: amplifier output per actuator [V]
+- ``/plant/excitation/force``: total external force on the beam [N]
+- ``/plant/safety/state``: amplifier state (0 IDLE, 1 ARMED, 2 FAULT, 3 ESTOP)
+
+Share a recording with the controller by giving both the same ``recording_id`` (application
+id "piezohil"); each process writes its own sink (``.rrd`` file or a viewer over gRPC) and
+``rerun rrd merge`` joins the files.
+"""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+APP_ID = "piezohil"
+RING = 1 << 15  #: rows (6.5 s at 5 kHz): the sender has that long to catch up
+
+
+class Recorder:
+    """The loop's side: a ring of ``RING`` rows of the emulator's state after each step."""
+
+    def __init__(self, n_modes: int, n_log_modes: int, m: int, ring: int = RING):
+        self.ring = ring
+        self.n_log = n_log_modes
+        self.t = np.zeros(ring)
+        self.q = np.zeros((ring, n_modes))  # all modes: y needs them all
+        self.qd = np.zeros((ring, n_log_modes))
+        self.volts = np.zeros((ring, m))
+        self.force = np.zeros(ring)
+        self.state = np.zeros(ring)
+        self.written = 0  # rows ever written; bumped after a row is complete
+
+    def record(self, emu) -> None:
+        i = self.written % self.ring
+        st = emu.stepper
+        self.t[i] = emu.k * emu.dt
+        self.q[i] = st.q
+        self.qd[i] = st.qd[: self.n_log]
+        self.volts[i] = emu.volts
+        self.force[i] = emu.force_total
+        self.state[i] = emu.safety.state
+        self.written += 1
+
+
+class TruthLog:
+    """Sends a :class:`Recorder`'s rows to rerun from its own thread. ``rrd``: file to write;
+    else with ``recording_id`` only, stream to a viewer at ``url`` (rerun's default if None)."""
+
+    def __init__(self, emu, rrd: str | None = None, recording_id: str | None = None,
+                 url: str | None = None, period: float = 0.1, log_modes: int | None = None):
+        import rerun as rr
+
+        self.rr = rr
+        self.emu = emu
+        n = emu.truth.n_modes
+        self.n_log = min(n, log_modes if log_modes is not None else emu.options.log_modes)
+        self.recorder = Recorder(n, self.n_log, emu.m)
+        self.Y = emu.truth.Y  # (n_nodes, n)
+        self.period = period
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+        if rrd:
+            self.rec.save(rrd)
+        else:
+            self.rec.connect_grpc(url) if url else self.rec.connect_grpc()
+        self.rrd, self.url = rrd, url
+        self.sent_rows = 0
+        self.dropped_rows = 0
+        self.batches = 0
+        self.error: str | None = None
+        self._read = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="truth-log", daemon=True)
+        self._styles()
+
+    def _styles(self) -> None:
+        rr, rec = self.rr, self.rec
+        nodes = self.Y.shape[0]
+        rr.log("/plant/y", rr.SeriesLines(names=[f"node {k}" for k in range(1, nodes + 1)]), static=True,
+               recording=rec)
+        for path in ("/plant/modal/q", "/plant/modal/qdot"):
+            rr.log(path, rr.SeriesLines(names=[f"mode {k}" for k in range(1, self.n_log + 1)]), static=True,
+                   recording=rec)
+        rr.log("/plant/voltage/applied", rr.SeriesLines(names=[f"actuator {a.element}" for a in
+                                                               self.emu.rig.beam.actuators]),
+               static=True, recording=rec)
+        rr.log("/plant/excitation/force", rr.SeriesLines(names=["force"]), static=True, recording=rec)
+        rr.log("/plant/safety/state", rr.SeriesLines(names=["state"]), static=True, recording=rec)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self._send()
+
+    def _send(self) -> None:
+        rec = self.recorder
+        w = rec.written  # rows below w are complete
+        r = self._read
+        if w - r > rec.ring:  # the loop lapped us: those rows are gone
+            self.dropped_rows += w - r - rec.ring
+            r = w - rec.ring
+        if w <= r:
+            return
+        idx = np.arange(r, w) % rec.ring
+        t = rec.t[idx]
+        rr = self.rr
+        cols = {
+            "/plant/y": rec.q[idx] @ self.Y.T,
+            "/plant/modal/q": rec.q[idx, : self.n_log],
+            "/plant/modal/qdot": rec.qd[idx],
+            "/plant/voltage/applied": rec.volts[idx],
+            "/plant/excitation/force": rec.force[idx, None],
+            "/plant/safety/state": rec.state[idx, None],
+        }
+        # Rows may have been overwritten while we copied: keep only those still valid.
+        lost = rec.written - rec.ring - r
+        if lost > 0:
+            keep = slice(lost, None)
+            t = t[keep]
+            cols = {k: v[keep] for k, v in cols.items()}
+            self.dropped_rows += lost
+        try:
+            index = [rr.TimeColumn("t", duration=t)]
+            for path, values in cols.items():
+                rr.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values),
+                                recording=self.rec)
+        except Exception as exc:  # logging must never take the emulator down
+            self.error = f"{type(exc).__name__}: {exc}"
+        self.sent_rows += len(t)
+        self.batches += 1
+        self._read = w
+
+    def stop(self) -> dict:
+        """Send what is left, flush the sink; returns what was logged."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=10)
+        self._send()
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        except Exception as exc:
+            self.error = self.error or f"{type(exc).__name__}: {exc}"
+        out = {"rrd": self.rrd, "recording_id": str(self.rec.get_recording_id()), "rows": self.sent_rows,
+               "dropped_rows": self.dropped_rows, "batches": self.batches,
+               "entities": ["/plant/y", "/plant/modal/q", "/plant/modal/qdot", "/plant/voltage/applied",
+                            "/plant/excitation/force", "/plant/safety/state"]}
+        if self.error:
+            out["error"] = self.error
+        return out
