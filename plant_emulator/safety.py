@@ -43,6 +43,7 @@ class Safety:
         self.stale = float(stale)
         self.state = IDLE
         self.faults = 0
+        self.faults_seen = 0  # every fault bit ever raised (faults clears on CLEAR_FAULT)
         self.target = [0.0] * self.m
         self.last_seq: int | None = None
         self.last_valid = -math.inf  # time [s] of the last valid setpoint (or of ARM)
@@ -88,6 +89,7 @@ class Safety:
         self.estops += 1
         self.state = ESTOP
         self.faults |= FAULT_ESTOP
+        self.faults_seen |= FAULT_ESTOP
         self._safe()
 
     def clear_fault(self) -> None:
@@ -152,6 +154,7 @@ class Safety:
         elif now - self.last_valid > self.watchdog:
             self.state = FAULT
             self.faults |= FAULT_WATCHDOG
+            self.faults_seen |= FAULT_WATCHDOG
             self.watchdog_trips += 1
             self._safe()
         return self.target
@@ -160,6 +163,7 @@ class Safety:
         return {
             "state": STATE_NAMES[self.state],
             "faults": self.faults,
+            "faults_seen": self.faults_seen,
             "setpoints_accepted": self.accepted,
             "setpoints_superseded": self.superseded,
             "setpoints_rejected": {r: self.rejected.get(r, 0) for r in REASONS},

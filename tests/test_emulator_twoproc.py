@@ -128,6 +128,9 @@ def test_handshake_samples_and_static_strain_under_voltage(damped_rig):
         emu.pump(0.2)
         seqs = [s.seq for s in emu.samples]
         assert len(seqs) > 50 and all(b > a for a, b in zip(seqs, seqs[1:]))
+        # Device time is the step index times 500 us (2 kHz), the seq that index modulo 2^16.
+        assert all(s.device_time_us % 500 == 0 and (s.device_time_us // 500) & 0xFFFF == s.seq
+                   for s in emu.samples)
         assert all(abs(s.readings[0]) < 1e-7 for s in emu.samples)  # at rest, 0 V: noise only
         assert emu.command(CommandCode.ARM).state is State.ARMED
         emu.samples.clear()
@@ -178,7 +181,7 @@ def test_arming_watchdog_and_rejections(damped_rig):
     rej = summary["setpoints_rejected"]
     assert rej["beyond_limit"] == 1 and rej["out_of_sequence"] == 1
     assert rej["not_armed"] > 0
-    assert summary["watchdog_trips"] == 1
+    assert summary["watchdog_trips"] == 1 and summary["faults_seen"] & 0x08 and summary["faults"] == 0
     assert summary["max_abs_voltage_v"] <= 4200.0 and summary["max_abs_voltage_v"] == pytest.approx(100.0, abs=5250 / 32767)
 
 
@@ -236,3 +239,25 @@ def test_bad_emulator_table_exits_2_naming_file_and_field(tmp_path, cli):
     r = cli("emulate", str(p), "--link", "pty", "--duration", "0.1")
     assert r.returncode == 2
     assert str(p) in r.stderr and "emulator.refine" in r.stderr
+
+
+def test_sigint_and_duration_end_cleanly(damped_rig):
+    emu = Emu(damped_rig, "--no-schedule")
+    assert emu.command(CommandCode.ARM).state is State.ARMED
+    emu.stream([300.0], 0.1)
+    emu.proc.send_signal(signal.SIGINT)
+    # The last word on the link is a Status at 0 V, disarmed.
+    st = emu.wait(Status, 5.0, lambda m: m.state is State.IDLE)
+    assert st.faults == 0
+    out, err = emu.proc.communicate(timeout=20)
+    emu.link.close()
+    assert emu.proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["event"] == "summary" and summary["reason"] == "stopped" and summary["state"] == "IDLE"
+    # --duration: device time, then a clean exit with the summary.
+    r = subprocess.run([sys.executable, "-m", "controller.cli", "emulate", damped_rig, "--link", "pty",
+                        "--duration", "0.2"], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["reason"] == "duration" and summary["device_time_s"] == pytest.approx(0.2)
+    assert summary["steps"] + summary["missed_steps"] == 400
