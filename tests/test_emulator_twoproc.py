@@ -24,7 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
        "PYTHONUNBUFFERED": "1"}
 RIG_TEXT = (ROOT / "plant_emulator" / "rigs" / "steel-cantilever.toml").read_text()
-WATCHDOG = 0.02
+# Long enough that this test process, on a shared 2-core VM that stalls for tens of ms at times,
+# never trips it while streaming; short enough that a deliberate silence does within the waits.
+WATCHDOG = 0.25
 
 
 class Emu:
@@ -43,8 +45,13 @@ class Emu:
         self.status: Status | None = None
         self.samples: list[Sample] = []
         self.handshake = self.wait(Handshake, 5.0)
-        self.link.send(Status(1))  # be heard: samples and heartbeats start
+        self.sent = 0
+        self.send(Status(1))  # be heard: samples and heartbeats start
         self.seq = 0
+
+    def send(self, msg) -> None:
+        self.link.send(msg)
+        self.sent += 1
 
     def pump(self, seconds: float, until=None):
         """Receive for up to ``seconds``, keeping the newest Status and every Sample."""
@@ -74,8 +81,9 @@ class Emu:
         raise AssertionError(f"no {kind.__name__} within {seconds} s (status {self.status})")
 
     def command(self, code, **kw) -> Status:
-        self.link.send(Command(code, **kw))
-        return self.wait(Status, 2.0)
+        """Send a command; the first Status that counts it as received (rx_ok) answers it."""
+        self.send(Command(code, **kw))
+        return self.wait(Status, 2.0, lambda m: m.rx_ok == self.sent & 0xFFFF)
 
     def stream(self, volts, seconds: float):
         """Answer every sample with a setpoint (as a controller does) for ``seconds``."""
@@ -85,7 +93,7 @@ class Emu:
             if type(m) is Sample:
                 self.samples.append(m)
                 self.seq = (self.seq + 1) & 0xFFFF
-                self.link.send(Setpoint(self.seq, tuple(volts)))
+                self.send(Setpoint(self.seq, tuple(volts)))
             elif type(m) is Status:
                 self.status = m
 
@@ -120,6 +128,9 @@ def test_handshake_samples_and_static_strain_under_voltage(damped_rig):
         emu.pump(0.2)
         seqs = [s.seq for s in emu.samples]
         assert len(seqs) > 50 and all(b > a for a, b in zip(seqs, seqs[1:]))
+        # Device time is the step index times 500 us (2 kHz), the seq that index modulo 2^16.
+        assert all(s.device_time_us % 500 == 0 and (s.device_time_us // 500) & 0xFFFF == s.seq
+                   for s in emu.samples)
         assert all(abs(s.readings[0]) < 1e-7 for s in emu.samples)  # at rest, 0 V: noise only
         assert emu.command(CommandCode.ARM).state is State.ARMED
         emu.samples.clear()
@@ -152,9 +163,11 @@ def test_arming_watchdog_and_rejections(damped_rig):
         assert emu.command(CommandCode.ARM).state is State.ARMED
         emu.stream([100.0], 0.1)
         # Beyond the clamp (representable: full scale is 1.25 x clamp), then out of sequence, then stale seq.
-        emu.link.send(Setpoint(emu.seq + 1, (5000.0,)))
-        emu.link.send(Setpoint(emu.seq, (50.0,)))
+        assert emu.status.state is State.ARMED
+        emu.send(Setpoint(emu.seq + 1, (5000.0,)))
+        emu.send(Setpoint(emu.seq, (50.0,)))
         emu.stream([100.0], 0.05)
+        assert emu.status.state is State.ARMED
         # Silence: the watchdog trips within its time and reports the fault.
         st = emu.wait(Status, 2.0, lambda m: m.state is State.FAULT)
         assert st.faults & 0x08  # WATCHDOG
@@ -168,7 +181,7 @@ def test_arming_watchdog_and_rejections(damped_rig):
     rej = summary["setpoints_rejected"]
     assert rej["beyond_limit"] == 1 and rej["out_of_sequence"] == 1
     assert rej["not_armed"] > 0
-    assert summary["watchdog_trips"] == 1
+    assert summary["watchdog_trips"] == 1 and summary["faults_seen"] & 0x08 and summary["faults"] == 0
     assert summary["max_abs_voltage_v"] <= 4200.0 and summary["max_abs_voltage_v"] == pytest.approx(100.0, abs=5250 / 32767)
 
 
@@ -226,3 +239,25 @@ def test_bad_emulator_table_exits_2_naming_file_and_field(tmp_path, cli):
     r = cli("emulate", str(p), "--link", "pty", "--duration", "0.1")
     assert r.returncode == 2
     assert str(p) in r.stderr and "emulator.refine" in r.stderr
+
+
+def test_sigint_and_duration_end_cleanly(damped_rig):
+    emu = Emu(damped_rig, "--no-schedule")
+    assert emu.command(CommandCode.ARM).state is State.ARMED
+    emu.stream([300.0], 0.1)
+    emu.proc.send_signal(signal.SIGINT)
+    # The last word on the link is a Status at 0 V, disarmed.
+    st = emu.wait(Status, 5.0, lambda m: m.state is State.IDLE)
+    assert st.faults == 0
+    out, err = emu.proc.communicate(timeout=20)
+    emu.link.close()
+    assert emu.proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["event"] == "summary" and summary["reason"] == "stopped" and summary["state"] == "IDLE"
+    # --duration: device time, then a clean exit with the summary.
+    r = subprocess.run([sys.executable, "-m", "controller.cli", "emulate", damped_rig, "--link", "pty",
+                        "--duration", "0.2"], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["reason"] == "duration" and summary["device_time_s"] == pytest.approx(0.2)
+    assert summary["steps"] + summary["missed_steps"] == 400
