@@ -19,6 +19,9 @@ COMMANDS: list[tuple[str, str]] = [
     ("simulate", "controller.commands.simulate"),
     ("place", "controller.commands.place"),
     ("study", "controller.commands.study"),
+    ("design", "controller.commands.design"),
+    ("control", "controller.commands.control"),
+    ("demo", "controller.commands.demo"),
     ("dbc", "controller.commands.dbc"),
 ]
 
@@ -52,10 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from plant_emulator.rig import RigError  # local: keep `piezohil --help` light
     from controller.laws import DesignError
+    from controller.errors import DesignFileError
 
     try:
         return int(args.func(args) or 0)
-    except (RigError, UsageError, DesignError) as exc:
+    except (RigError, UsageError, DesignError, DesignFileError) as exc:
         print(f"piezohil {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -31,13 +31,10 @@ from plant_emulator.rig import EmulatorConfig, Rig
 from plant_emulator.sensors import output_matrix
 
 from . import gains, laws
+from .errors import DesignFileError
 
 FORMAT = "piezohil-design"
 VERSION = 1
-
-
-class DesignFileError(ValueError):
-    """A design file that cannot be used: names the file and what is wrong."""
 
 
 @dataclass
