@@ -11,6 +11,7 @@ import json
 import math
 import signal
 import sys
+import time
 
 
 def register(sub) -> None:
@@ -30,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--faults", metavar="SPEC", default=None,
+                   help="inject faults into what this side sends, e.g. loss=0.01,flip=1e-4,die=5 "
+                        "(see firmware_protocol.faults; for tests and soaks, never on a bench)")
     p.set_defaults(func=run)
 
 
@@ -77,6 +81,14 @@ def run(args) -> int:
         link = open_link(args.link, role="controller", node=int(d.meta.get("node_id", 1)))
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot open link {args.link!r}: {exc}") from None
+    if args.faults:
+        from firmware_protocol import faults
+
+        try:
+            link = faults.wrap(link, args.faults)
+        except ValueError as exc:
+            link.close()
+            raise UsageError(f"--faults: {exc}") from None
     log = None
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog
@@ -105,6 +117,7 @@ def run(args) -> int:
             on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex["node"], amplitude=args.impulse,  # noqa: E731
                                            duration=ex["duration"])
         ctl.run(stop=lambda: bool(stopping), on_start=on_start)
+        ended = time.monotonic()  # after safe_stop: CLOCK_MONOTONIC, comparable across processes
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -112,7 +125,10 @@ def run(args) -> int:
         link.close()
     out = ctl.summary()
     out["realtime"] = granted
+    out["ended_monotonic_s"] = ended
     out["log"] = logged
+    if hasattr(link, "faults"):
+        out["faults_injected"] = link.faults.as_dict()
     if args.json:
         print(json.dumps(out, indent=2))
     else:

@@ -36,7 +36,47 @@ def register(sub) -> None:
                    help="rerun recording id (share the controller's); without --rrd, stream to a viewer")
     p.add_argument("--rerun-url", default=None, metavar="URL",
                    help="viewer gRPC URL for --recording-id without --rrd (default: rerun's)")
+    p.add_argument("--faults", metavar="SPEC", default=None,
+                   help="inject faults into what the emulator sends, e.g. loss=0.01,flip=1e-4 "
+                        "(see firmware_protocol.faults)")
+    p.add_argument("--trace", action="store_true",
+                   help="report every change of the safety state and of the outputs between 0 V and "
+                        "energised, with CLOCK_MONOTONIC times, in the summary (for time-to-0 V tests)")
     p.set_defaults(func=run)
+
+
+class OutputTrace:
+    """Recorder hook (``Emulator.recorder``): logs ``(monotonic s, device s, state, peak |V|)``
+    whenever the safety state changes or the outputs go between exactly 0 V and energised.
+    CLOCK_MONOTONIC is system-wide, so another process can time its own events against it."""
+
+    MAX = 10000  #: events kept (the first ones, then the last ones)
+
+    def __init__(self, inner=None):
+        import time
+
+        self.inner = inner
+        self.events: list = []
+        self.dropped = 0
+        self._key = None
+        self._mono = time.monotonic
+
+    def record(self, emu) -> None:
+        v = max(abs(x) for x in emu.volts)
+        key = (emu.safety.state, v != 0.0)
+        if key != self._key:
+            self._key = key
+            if len(self.events) >= self.MAX:
+                del self.events[self.MAX // 2]
+                self.dropped += 1
+            self.events.append((self._mono(), emu.t, key[0], v))
+        if self.inner is not None:
+            self.inner.record(emu)
+
+    def as_list(self) -> list[dict]:
+        from plant_emulator.safety import STATE_NAMES
+
+        return [{"mono_s": m, "t_s": t, "state": STATE_NAMES[s], "v": v} for m, t, s, v in self.events]
 
 
 def run(args) -> int:
@@ -60,6 +100,14 @@ def run(args) -> int:
         link = open_link(url, role="amplifier", node=r.link.node_id)
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot open link {url!r}: {exc}") from None
+    if args.faults:
+        from firmware_protocol import faults
+
+        try:
+            link = faults.wrap(link, args.faults)
+        except ValueError as exc:
+            link.close()
+            raise UsageError(f"--faults: {exc}") from None
     log = None
     if args.rrd or args.recording_id:
         from plant_emulator.truth_log import TruthLog
@@ -67,6 +115,9 @@ def run(args) -> int:
         log = TruthLog(emu, rrd=args.rrd, recording_id=args.recording_id, url=args.rerun_url)
         emu.recorder = log.recorder
         log.start()
+    trace = None
+    if args.trace:
+        trace = emu.recorder = OutputTrace(emu.recorder)
     granted = None
     if args.realtime or args.cpu is not None:
         from plant_emulator.emulator import realtime
@@ -97,5 +148,10 @@ def run(args) -> int:
     out = {"event": "summary", "reason": reason, "exit_code": code, **emu.summary(), "link": counters}
     if logged is not None:
         out["rerun"] = logged
+    if hasattr(link, "faults"):
+        out["faults_injected"] = link.faults.as_dict()
+    if trace is not None:
+        out["trace"] = trace.as_list()
+        out["trace_dropped"] = trace.dropped
     print(json.dumps(out), flush=True)
     return code
