@@ -69,4 +69,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # As ``python -m controller.cli`` this file is __main__, while the commands raise
+    # controller.cli.UsageError, another class than __main__.UsageError: run that module's main so
+    # usage errors exit 2 with one line (found by tests/test_fuzz_design.py; was a traceback, exit 1).
+    from controller.cli import main as _main
+
+    sys.exit(_main())

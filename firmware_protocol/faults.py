@@ -157,6 +157,7 @@ class FaultCounters:
     delay_s_total: float = 0.0  # sum of the holds [s]
     died: bool = False
     died_at_s: float | None = None  # since the wrapper was made
+    died_monotonic_s: float | None = None  # CLOCK_MONOTONIC (system-wide: other processes compare)
     dead_dropped_tx: int = 0  # messages swallowed after death
     dead_dropped_rx: int = 0  # messages (or byte chunks) discarded after death
 
@@ -270,7 +271,8 @@ class FaultyLink:
             self._dead = True
             f = self.faults
             f.died = True
-            f.died_at_s = time.monotonic() - self._t0
+            f.died_monotonic_s = time.monotonic()
+            f.died_at_s = f.died_monotonic_s - self._t0
             self._queue.clear()
             self._held = None
             if s.die_mode == "close":

@@ -23,6 +23,18 @@ from firmware_protocol.messages import Sample, Setpoint
 N = 20000
 
 
+def as_received(msg, can_bus: bool = False):
+    """``msg`` as a fault-free wire delivers it (voltages quantised to the int16 scaling)."""
+    from firmware_protocol.can_codec import CanCodec
+    from firmware_protocol.serial_codec import SerialCodec
+
+    if can_bus:
+        tx, rx = CanCodec("controller"), CanCodec("amplifier")
+        out = [rx.decode(f) for f in tx.encode(msg)]
+        return [m for m in out if m is not None][0]
+    return SerialCodec("amplifier").feed(SerialCodec("controller").encode(msg))[0]
+
+
 def within_binomial(count: int, n: int, p: float, k: float = 5.0) -> bool:
     mean, sd = n * p, math.sqrt(n * p * (1 - p))
     return abs(count - mean) <= k * sd + 1  # +1: a rate so small that the sd is below one count
@@ -143,7 +155,7 @@ def test_bit_flips_at_their_rate_never_deliver_a_corrupted_message(pty_pair):
     bits = 8 * ctl.counters.bytes_sent
     assert within_binomial(c.flipped_bits, bits, 2e-4)
     for m in got:
-        assert m == Setpoint(m.seq, (float(m.seq % 1000),))
+        assert m == as_received(Setpoint(m.seq, (float(m.seq % 1000),)))
     lost = N - len(got)
     assert c.flipped_frames <= lost <= 2 * c.flipped_frames
     rc = amp.counters
@@ -210,7 +222,8 @@ def test_can_link_loss_and_flips_never_raise():
         assert within_binomial(c.lost, 5000, 0.05)
         assert c.flipped_frames > 0
         assert len(got) <= 5000 - c.lost
-        intact = sum(1 for m in got if type(m) is Setpoint and m == Setpoint(m.seq, (float(m.seq % 1000),)))
+        intact = sum(1 for m in got if type(m) is Setpoint
+                     and m == as_received(Setpoint(m.seq, (float(m.seq % 1000),)), can_bus=True))
         assert intact >= 5000 - c.lost - c.flipped_frames
     finally:
         tx.close()
