@@ -242,6 +242,12 @@ class Controller:
         except ControlError:
             gc.unfreeze()
             return self._finish(self.reason or "not_armed")
+        except Exception as exc:
+            # ARM may have gone out: on_start or the link failing here must still end in 0 V and
+            # DISARM (it used to escape, leaving the amplifier ARMED until its watchdog faulted it).
+            gc.unfreeze()
+            self.stats.faults.append(f"start-up: {type(exc).__name__}: {exc}")
+            return self._finish("link_closed" if isinstance(exc, LinkClosed) else "law_error")
         # Start from the newest sample: what queued up during start-up is history.
         first = None
         t_wait = mono()

@@ -204,3 +204,33 @@ def test_sigkill_ends_in_0v_by_the_watchdog(rig_and_design, record_property):
     record("SIGKILL", dt, record_property)
     assert WATCHDOG - 0.01 <= dt <= WATCHDOG + 0.1 and ev["state"] == "FAULT"
     assert summary["watchdog_trips"] == 1
+
+
+def test_exception_at_start_up_after_arming_disarms(rig_and_design, record_property):
+    """Bug found and fixed here: an exception in ``on_start`` (after ARM went out, e.g. an
+    excitation command that cannot be built) escaped ``Controller.run`` without 0 V + DISARM, so
+    the amplifier stayed ARMED until its watchdog faulted it. Now it is disarmed at once."""
+    rig, _, design = rig_and_design
+    emu = Emulator(rig)
+    t_raise = []
+    try:
+        link = open_link(emu.peer, role="controller")
+        ctl = runtime.Controller(design, link, None, runtime.Options(duration=10.0))
+        ctl.connect()
+
+        def failing_start():
+            t_raise.append(time.monotonic())
+            raise KeyError("excitation node")
+
+        reason = ctl.run(on_start=failing_start)
+        link.close()
+        time.sleep(WATCHDOG + 0.1)  # long enough for the watchdog to show if DISARM had not come
+    finally:
+        summary = emu.finish()
+    assert reason == "law_error" and "start-up" in ctl.stats.faults[0]
+    trace = summary["trace"]
+    assert any(e["state"] == "ARMED" for e in trace)
+    zero = [e for e in trace if e["mono_s"] >= t_raise[0] - 0.01 and e["state"] != "ARMED"]
+    dt = zero[0]["mono_s"] - t_raise[0]
+    record("exception at start-up", dt, record_property)
+    assert zero[0]["state"] == "IDLE" and dt <= STOP_BOUND and summary["watchdog_trips"] == 0
