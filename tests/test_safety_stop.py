@@ -15,7 +15,9 @@ figures are in docs/RELIABILITY.md):
   (0.2 ms) plus the pty.
 - stops where the controller cannot speak (link dies, SIGKILL): the amplifier's watchdog
   (``WATCHDOG`` = 0.2 s in the test rig) drives 0 V and FAULT: time to 0 V in
-  [WATCHDOG - 0.01 s, WATCHDOG + 0.1 s] from the last moment the controller could send.
+  [WATCHDOG - 0.05 s, WATCHDOG + 0.1 s] from the death or the kill. The watchdog counts from the
+  last setpoint, which is up to a period before the event, or longer when the controller process
+  stalled just before it (the lower margin).
 """
 from __future__ import annotations
 
@@ -183,7 +185,7 @@ def test_link_death_ends_in_0v_by_the_watchdog(rig_and_design, mode, record_prop
         summary = emu.finish()
     dt, ev = time_to_zero(summary, t_death)
     record(f"link dies ({mode})", dt, record_property)
-    assert WATCHDOG - 0.01 <= dt <= WATCHDOG + 0.1 and ev["state"] == "FAULT"
+    assert WATCHDOG - 0.05 <= dt <= WATCHDOG + 0.1 and ev["state"] == "FAULT"
     assert summary["watchdog_trips"] == 1
 
 
@@ -202,7 +204,7 @@ def test_sigkill_ends_in_0v_by_the_watchdog(rig_and_design, record_property):
         summary = emu.finish()
     dt, ev = time_to_zero(summary, t_kill)
     record("SIGKILL", dt, record_property)
-    assert WATCHDOG - 0.01 <= dt <= WATCHDOG + 0.1 and ev["state"] == "FAULT"
+    assert WATCHDOG - 0.05 <= dt <= WATCHDOG + 0.1 and ev["state"] == "FAULT"
     assert summary["watchdog_trips"] == 1
 
 
