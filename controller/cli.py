@@ -26,8 +26,7 @@ COMMANDS: list[tuple[str, str]] = [
 ]
 
 
-class UsageError(Exception):
-    """A user error: printed as one line, exit code 2, no traceback."""
+from controller.errors import UsageError  # noqa: E402  (re-exported for the subcommands)
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

@@ -141,31 +141,62 @@ def _modal_dss(omega: np.ndarray, Bv: np.ndarray, dt: float, zeta=0.0) -> tuple[
     return zoh(modal_state_matrix(omega, zeta), modal_input_matrix(Bv), dt)
 
 
+def dare_doubling(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, iters: int = 80) -> np.ndarray:
+    """Stabilising solution of ``X = A'XA - A'XB (R + B'XB)^-1 B'XA + Q`` by the structured
+    doubling algorithm (quadratic convergence; no Schur reordering, so it copes with lightly
+    damped modes where scipy's QZ-based solver gives up)."""
+    n = A.shape[0]
+    Ak, Gk, Hk = A.copy(), B @ np.linalg.solve(R, B.T), Q.copy()
+    I = np.eye(n)
+    for _ in range(iters):
+        W = np.linalg.inv(I + Gk @ Hk)
+        A1 = Ak @ W @ Ak
+        G1 = Gk + Ak @ W @ Gk @ Ak.T
+        H1 = Hk + Ak.T @ Hk @ W @ Ak
+        done = np.linalg.norm(H1 - Hk) <= 1e-13 * max(np.linalg.norm(H1), 1e-300)
+        Ak, Gk, Hk = A1, (G1 + G1.T) / 2, (H1 + H1.T) / 2
+        if done:
+            break
+    return Hk
+
+
 def kalman_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, Rn: np.ndarray) -> np.ndarray:
     """Steady-state Kalman filter gain ``L = P C^T (C P C^T + Rn)^-1`` of the measurement update,
-    with ``P`` the predicted covariance from the discrete Riccati equation."""
-    P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, Rn)
+    with ``P`` the predicted covariance of the discrete Riccati equation (scipy's solver, or the
+    doubling algorithm where scipy's reordering fails)."""
+    try:
+        P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, Rn)
+    except (ValueError, np.linalg.LinAlgError):
+        P = dare_doubling(A.T, C.T, Q, Rn)
     return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
 
 
-def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int) -> np.ndarray:
+def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0) -> np.ndarray:
     """One loop step of plant (``Ap, Bp, Cp``) + observer + law of window ``w`` + delay, on the
-    state ``[x_plant, x_hat_pred, v_held]`` (clamp inactive)."""
+    state ``[x_plant, x_hat_pred, v_newest, v_older...]`` (clamp inactive).
+
+    ``late = 0`` is the nominal timing (the voltage commanded after sample k is held from sample
+    k+1 on, as the observer assumes); ``late = 1`` models setpoints that always arrive one sample
+    late, so the plant holds the command before the one the observer thinks it holds."""
     A, B, C, L, K = d.A, d.B, d.C, d.L, d.K[w]
     n, S, m = Ap.shape[0], A.shape[0], B.shape[1]
+    N = n + S + m * (1 + late)
+    applied = n + S + m * late  # where the command the plant holds sits in the state
     ALC = A @ L @ Cp
     AIL = A @ (np.eye(S) - L @ C)
-    M = np.zeros((n + S + m, n + S + m))
-    M[:n, :n], M[:n, n + S:] = Ap, Bp
-    M[n:n + S, :n], M[n:n + S, n:n + S], M[n:n + S, n + S:] = ALC, AIL, B
-    M[n + S:, :n], M[n + S:, n:n + S], M[n + S:, n + S:] = -K @ ALC, -K @ AIL, -K @ B
+    M = np.zeros((N, N))
+    M[:n, :n], M[:n, applied:applied + m] = Ap, Bp
+    M[n:n + S, :n], M[n:n + S, n:n + S], M[n:n + S, n + S:n + S + m] = ALC, AIL, B
+    M[n + S:n + S + m] = -K @ M[n:n + S]
+    for j in range(1, late + 1):  # the queue of commands not yet applied shifts by one
+        M[n + S + m * j:n + S + m * (j + 1), n + S + m * (j - 1):n + S + m * j] = np.eye(m)
     return M
 
 
-def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None) -> float:
+def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> float:
     """Spectral radius of one full time-sharing cycle of the sampled closed loop."""
     iv = d.interval_steps if interval_steps is None else interval_steps
-    maps = [closed_loop_step(Ap, Bp, Cp, d, w) for w in range(d.n_windows)]
+    maps = [closed_loop_step(Ap, Bp, Cp, d, w, late) for w in range(d.n_windows)]
     P = np.eye(maps[0].shape[0])
     for M in maps:
         P = np.linalg.matrix_power(M, iv if d.n_windows > 1 else 1) @ P
@@ -201,7 +232,10 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     n_all = design.n_modes
     n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
     n_c = min(n_c, n_all)
-    n_o = ob.modes or int(np.sum(design.omega / (2 * np.pi) < rate / 2))
+    # Observer: every design mode when there are few (then the design model has no observation
+    # spillover at all, which is what makes the loop robust to a late setpoint), else those below
+    # the Nyquist frequency.
+    n_o = ob.modes or (n_all if n_all <= MAX_FULL_OBSERVER else int(np.sum(design.omega / (2 * np.pi) < rate / 2)))
     n_o = min(max(n_o, n_c), n_all)
     if rig.control.law != "pinv" and m > n_c:
         raise laws.DesignError(f"{m} actuators but only {n_c} controlled modes at {rate:g} Hz: "
@@ -263,12 +297,17 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
 
     # Interval: among whole-step intervals whose loop on the whole design plant has no growing
-    # mode, the one whose controlled modes decay fastest. (Modes the law never controls stay
-    # undamped in the design model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.)
-    Ap, Bp, Cp = plant_matrices(design, dt, rig.sensors)
-    ctl = _truncated(design, n_c)
+    # mode, the one whose controlled modes decay fastest in the worse of two timings: nominal,
+    # and every setpoint one sample late (a loaded host; switching near modal periods makes some
+    # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
+    # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
+    zeta = rig.control.damping
+    design_d = replace(design, zeta=np.full(design.n_modes, zeta))
+    Ap, Bp, Cp = plant_matrices(design_d, dt, rig.sensors)
+    ctl = _truncated(design_d, n_c)
     Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
     cycle = lambda c: c * W * dt  # noqa: E731
+    rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
     if W == 1:
         best = 1
     elif interval_steps:
@@ -279,17 +318,18 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         scan = {}
         for c in cands:
             c = int(c)
-            rc = closed_loop_radius(Ac, Bc, Cc, d, c)
             ra = closed_loop_radius(Ap, Bp, Cp, d, c)
-            scan[c] = (ra, rc, -np.log(max(rc, 1e-300)) / cycle(c))
+            worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in (0, 1))
+            scan[c] = (ra, worst)
         ok = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
-        best = max(ok, key=lambda c: scan[c][2])
-        d.meta["interval_scan"] = {str(c): {"radius": v[0], "controlled_radius": v[1], "decay_rate": v[2]}
+        best = max(ok, key=lambda c: scan[c][1])
+        d.meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
                                    for c, v in scan.items()}
     d.interval_steps = best
     d.meta["interval_steps"] = best
     d.meta["interval_s"] = best * dt
     d.meta["stability"] = {"design": _stability(Ap, Bp, Cp, Ac, Bc, Cc, d, cycle(best))}
+    d.meta["stability"]["design"]["assumed_damping"] = zeta
     if check_truth and rig.emulator:
         truth = truthmod.build(rig)
         At, Bt, Ct = plant_matrices(truth, dt, rig.sensors)
@@ -302,6 +342,9 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     }
     return d
 
+
+#: Up to this many design modes the observer models them all by default.
+MAX_FULL_OBSERVER = 20
 
 #: A radius above 1 + this is a growing mode (the design model's uncontrolled modes sit at 1).
 GROWTH_TOL = 1e-9
@@ -318,9 +361,13 @@ def _truncated(truth, n: int):
 def _stability(Ap, Bp, Cp, Ac, Bc, Cc, d: RuntimeDesign, cycle_s: float) -> dict:
     ra = closed_loop_radius(Ap, Bp, Cp, d)
     rc = closed_loop_radius(Ac, Bc, Cc, d)
+    ra1 = closed_loop_radius(Ap, Bp, Cp, d, late=1)
+    rc1 = closed_loop_radius(Ac, Bc, Cc, d, late=1)
     return {"radius": ra, "controlled_radius": rc, "cycle_s": cycle_s,
             "controlled_decay_rate": -np.log(max(rc, 1e-300)) / cycle_s,
-            "stable": bool(ra <= 1 + GROWTH_TOL and rc < 1)}
+            "stable": bool(ra <= 1 + GROWTH_TOL and rc < 1),
+            "late_radius": ra1, "late_controlled_radius": rc1,
+            "robust_to_late_setpoints": bool(ra1 <= 1 + GROWTH_TOL and rc1 < 1)}
 
 
 def _mpv(rig: Rig) -> np.ndarray:

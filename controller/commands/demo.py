@@ -59,7 +59,11 @@ def metrics(t: np.ndarray, tip_u: np.ndarray, tip_c: np.ndarray, window: float) 
     peak = float(np.max(np.abs(tip_c[sc])))
     above = np.flatnonzero(np.abs(tip_c[sc]) > 0.1 * peak)
     settle = float(t[sc][above[-1]]) if above.size else 0.0
+    late = (t >= 0.2) & (t < window)
+    late_ratio = (float(np.max(np.abs(tip_c[late])) / np.max(np.abs(tip_u[late])))
+                  if late.any() and np.max(np.abs(tip_u[late])) > 0 else None)
     return {"tip_rms_uncontrolled_m": rms_u, "tip_rms_controlled_m": rms_c,
+            "tip_peak_ratio_after_0_2s": late_ratio,
             "tip_attenuation": rms_u / rms_c if rms_c > 0 else float("inf"),
             "tip_attenuation_db": 20 * np.log10(rms_u / rms_c) if rms_c > 0 else float("inf"),
             "settling_time_s": settle, "tip_peak_controlled_m": peak}

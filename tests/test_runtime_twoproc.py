@@ -1,0 +1,162 @@
+"""The controller against the emulator, two real OS processes over a pty (issue 6)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def start_emulator(rig: str, *extra: str) -> tuple[subprocess.Popen, dict]:
+    p = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", rig, "--link", "pty", "--no-schedule",
+                          "--duration", "60", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=ROOT, env=ENV)
+    line = p.stdout.readline()
+    assert line, p.stderr.read()
+    return p, json.loads(line)
+
+
+def stop_emulator(p: subprocess.Popen) -> dict | None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=20)
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    return json.loads(lines[-1]) if lines else None
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    proc = subprocess.run([sys.executable, "-m", "controller.cli", "demo", "--link", "pty", "--out", str(out), "--json"],
+                          capture_output=True, text=True, timeout=180, cwd=ROOT, env=ENV)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    return out, json.loads(proc.stdout)
+
+
+def test_demo_controls_the_beam(demo):
+    """With control on, the tip RMS over 0.6 s after the impulse is several times smaller than
+    without. Prediction: the uncontrolled undamped tip keeps its amplitude A (RMS A/sqrt 2) while the
+    controlled one decays at the design's rate s (about 48/s for the first mode), so the RMS ratio is
+    about sqrt(2 s T) = 7.6 over T = 0.6 s (measured about 6). We assert 3: robust to a shared
+    machine's missed cycles. After 0.2 s the controlled tip is below the sensors' noise floor
+    while the uncontrolled one still swings 15 um: the peak ratio is asserted below 0.1."""
+    _, d = demo
+    assert d["tip_attenuation"] > 3.0, d
+    assert d["tip_peak_ratio_after_0_2s"] < 0.1, d
+    assert d["peak_voltage_v"] <= d["clamp_v"]
+    assert d["emulator"]["max_abs_voltage_v"] <= d["clamp_v"]
+    for k in ("settling_time_s", "cycles", "missed_cycles", "lateness_p99_us", "link"):
+        assert k in d
+    assert d["settling_time_s"] < 0.3
+    assert d["faults"] == []
+
+
+def test_demo_writes_plot_and_a_readable_recording(demo):
+    out, d = demo
+    assert (out / "demo.png").stat().st_size > 20_000
+    rrd = out / "demo.rrd"
+    rerun = shutil.which("rerun")
+    if rerun is None:
+        pytest.skip("the rerun CLI is not on PATH")
+    v = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert v.returncode == 0, v.stderr
+    pr = subprocess.run([rerun, "rrd", "print", "-v", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert pr.returncode == 0
+    for path in ("/controller/sensors", "/controller/modal/estimated", "/controller/voltage/commanded",
+                 "/controller/voltage/sent", "/controller/window", "/controller/timing/lateness_us",
+                 "/controller/timing/compute_us", "/plant/y", "/plant/modal/q", "/plant/voltage/applied"):
+        assert path in pr.stdout, path
+
+
+def test_killed_emulator_ends_in_a_clean_fault_exit():
+    emu, ready = start_emulator("steel-cantilever")
+    ctl = subprocess.Popen([sys.executable, "-m", "controller.cli", "control", "steel-cantilever", "--link",
+                            ready["peer_url"], "--duration", "30", "--json"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
+    try:
+        time.sleep(2.0)  # design, handshake, arm, run a while
+        assert ctl.poll() is None, ctl.stderr.read()
+        emu.kill()
+        t0 = time.monotonic()
+        out, err = ctl.communicate(timeout=15)
+        took = time.monotonic() - t0
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+        emu.wait()
+    assert ctl.returncode == 3, err
+    s = json.loads(out)
+    assert s["reason"] in ("link_loss", "link_closed") and s["fault"]
+    assert "Traceback" not in err
+    # Link loss is declared after [link] loss_periods = 250 periods = 50 ms without a sample.
+    assert took < 5.0
+
+
+AGGRESSIVE = """
+[rig]
+name = "aggressive"
+[beam]
+width = 0.0125
+mass_matrix = "lumped"
+[[beam.segment]]
+length = 0.15
+thickness = 0.0021
+material = "steel"
+elements = 3
+[[support]]
+node = 1
+[[actuator]]
+element = 1
+material = "PZT"
+thickness = 0.0042
+[[sensor]]
+kind = "strain"
+element = 1
+full_scale = 1e-4
+resolution = 3e-9
+noise = 1e-8
+[[sensor]]
+kind = "displacement"
+node = 4
+full_scale = 1e-3
+resolution = 3e-8
+noise = 5e-8
+[control]
+weighting = 1e-4
+rate = 5000.0
+[limits]
+voltage = 20.0
+[link]
+url = "pty"
+"""
+
+
+def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
+    """R = 1e-4 asks for hundreds of volts after the impulse; the rig caps the amplifier at 20 V.
+    Neither the controller's sent voltages nor the emulator's applied ones ever exceed 20 V."""
+    rig = tmp_path / "aggressive.toml"
+    rig.write_text(AGGRESSIVE)
+    emu, ready = start_emulator(str(rig))
+    try:
+        proc = subprocess.run([sys.executable, "-m", "controller.cli", "control", str(rig), "--link", ready["peer_url"],
+                               "--duration", "0.6", "--impulse", "0.1", "--json", "--force"],
+                              capture_output=True, text=True, timeout=60, cwd=ROOT, env=ENV)
+    finally:
+        es = stop_emulator(emu)
+    assert proc.returncode in (0, 3), proc.stderr
+    s = json.loads(proc.stdout)
+    assert s["clamped_samples"] > 0, s
+    assert s["max_command_v"] > 20.0
+    assert s["max_sent_v"] <= 20.0
+    assert es is not None and es["max_abs_voltage_v"] <= 20.0
+    assert es["setpoints_rejected"]["beyond_limit"] == 0
