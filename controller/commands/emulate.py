@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 
@@ -61,6 +62,8 @@ def run(args) -> int:
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot open link {url!r}: {exc}") from None
     log = None
+    # The log (and rerun's own threads) start before any real-time request, so they stay at
+    # normal priority: the loop preempts them, never the other way round.
     if args.rrd or args.recording_id:
         from plant_emulator.truth_log import TruthLog
 
@@ -81,7 +84,7 @@ def run(args) -> int:
     ready = {"event": "ready", "rig": r.name, "link": link.url or url, "peer_url": link.peer_url,
              "rate_hz": emu.rate, "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
              "outputs": len(emu.clamp), "inputs": len(emu.sensors.sensors), "clamp_v": emu.clamp,
-             "pid": __import__("os").getpid(), "rrd": args.rrd, "recording_id": args.recording_id, "realtime": granted}
+             "pid": os.getpid(), "rrd": args.rrd, "recording_id": args.recording_id, "realtime": granted}
     print(json.dumps(ready), flush=True)
     code = 0
     try:
