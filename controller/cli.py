@@ -16,6 +16,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("modes", "controller.commands.modes"),
     ("emulate", "controller.commands.emulate"),
     ("rig", "controller.commands.rig"),
+    ("dbc", "controller.commands.dbc"),
 ]
 
 

@@ -13,9 +13,41 @@ from hypothesis import strategies as st
 from firmware_protocol import layout as L
 from firmware_protocol.messages import (Command, CommandCode, Handshake, InputChannel, InputKind,
                                         OutputChannel, Sample, Setpoint, State, Status)
+from firmware_protocol.can_codec import CanCodec
 from firmware_protocol.payload import float32
+from firmware_protocol.scaling import ChannelScales
+from firmware_protocol.serial_codec import SerialCodec
 
-from protocol_helpers import KINDS, pair, transfer
+
+KINDS = ("can", "canfd", "serial")
+PEER = {"controller": "amplifier", "amplifier": "controller"}
+
+
+def make_codec(kind: str, role: str, scales: ChannelScales | None = None, node: int = 1):
+    if kind == "serial":
+        return SerialCodec(role, node, scales=scales)
+    return CanCodec(role, node, fd=(kind == "canfd"), scales=scales)
+
+
+def transfer(kind: str, tx, rx, msg) -> list:
+    """Encode ``msg`` with ``tx``, decode every frame with ``rx``; the messages delivered."""
+    out = []
+    if kind == "serial":
+        out.extend(rx.feed(tx.encode(msg)))
+    else:
+        for frame in tx.encode(msg):
+            m = rx.decode(frame)
+            if m is not None:
+                out.append(m)
+    return out
+
+
+def pair(kind: str, sender_role: str, out_fs=(), in_fs=()):
+    """(sender, receiver) codecs that agree on the given full scales."""
+    tx = make_codec(kind, sender_role, ChannelScales(tuple(out_fs), tuple(in_fs)))
+    rx = make_codec(kind, PEER[sender_role], ChannelScales(tuple(out_fs), tuple(in_fs)))
+    return tx, rx
+
 
 EXAMPLES = 60
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -169,3 +201,15 @@ def test_encoder_refuses_misuse(kind):
         amp.encode(Setpoint(0, (0.0,)))
     with pytest.raises(ValueError):
         amp.encode(Handshake((OutputChannel(float("nan"), 1.0),), ()))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_numpy_arrays_and_scalars_encode(kind):
+    """The controller hands numpy arrays (float32 or float64) and numpy integer sequence numbers."""
+    np = pytest.importorskip("numpy")
+    tx, rx = pair(kind, "controller", out_fs=[100.0] * 3)
+    (m,) = transfer(kind, tx, rx, Setpoint(np.int64(70000), np.array([1.0, -250.0, np.nan], dtype=np.float32)))
+    assert m.seq == 70000 % 65536 and m.voltages == pytest.approx((1.0, -100.0, 0.0), abs=100 / 32767)
+    tx, rx = pair(kind, "amplifier", in_fs=[1e-3] * 4)
+    (m,) = transfer(kind, tx, rx, Sample(np.uint16(3), np.int64(2**33 + 5), np.linspace(-1e-3, 1e-3, 4)))
+    assert m.device_time_us == 5 and m.readings == pytest.approx(np.linspace(-1e-3, 1e-3, 4), abs=1e-3 / 32767)
