@@ -74,7 +74,8 @@ class Stats:
 
 
 class Emulator:
-    """The device: built from a rig, stepped with :meth:`step` (or :meth:`step_with`)."""
+    """The device: built from a rig, fed with :meth:`command` and :attr:`safety`, read with
+    :meth:`readings`, advanced with :meth:`step` (or :meth:`skip` when the loop ran late)."""
 
     def __init__(self, rig: Rig, options: Options | None = None, config: EmulatorConfig | None = None):
         self.rig = rig

@@ -82,7 +82,7 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     ready = {"event": "ready", "rig": r.name, "link": link.url or url, "peer_url": link.peer_url,
-             "rate_hz": emu.rate, "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
+             "rate_hz": int(emu.rate), "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
              "outputs": len(emu.clamp), "inputs": len(emu.sensors.sensors), "clamp_v": emu.clamp,
              "pid": os.getpid(), "rrd": args.rrd, "recording_id": args.recording_id, "realtime": granted}
     print(json.dumps(ready), flush=True)
