@@ -4,12 +4,13 @@ and only behaviour is checked (states, counts, values against closed forms)."""
 from __future__ import annotations
 
 import json
-import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -261,3 +262,66 @@ def test_sigint_and_duration_end_cleanly(damped_rig):
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["reason"] == "duration" and summary["device_time_s"] == pytest.approx(0.2)
     assert summary["steps"] + summary["missed_steps"] == 400
+
+
+CAN_CONTROLLER = r"""
+import json, sys, time
+from firmware_protocol.links import open_link
+from firmware_protocol.messages import Command, CommandCode, Handshake, Sample, Setpoint, Status
+link = open_link(sys.argv[1], role="controller")
+hs, st, n, seq = None, None, 0, 0
+end = time.monotonic() + 10
+while hs is None and time.monotonic() < end:
+    m = link.recv(0.1)
+    hs = m if type(m) is Handshake else None
+link.send(Status(1))
+link.send(Command(CommandCode.ARM))
+end = time.monotonic() + 1.0
+while time.monotonic() < end:
+    m = link.recv(0.05)
+    if type(m) is Status:
+        st = m
+    elif type(m) is Sample:
+        n += 1
+        seq = (seq + 1) & 0xFFFF
+        link.send(Setpoint(seq, (50.0,)))
+armed = st is not None and st.state.name == "ARMED"
+link.send(Command(CommandCode.DISARM))
+link.close()
+print(json.dumps({"handshake": hs is not None, "outputs": len(hs.outputs) if hs else 0, "armed": armed, "samples": n}))
+"""
+
+
+def test_udp_multicast_can_in_a_network_namespace(damped_rig):
+    """The same emulator on a python-can bus (udp_multicast, both processes in a private
+    namespace whose only interface is lo). Frames may be lost on it: only behaviour is checked."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 for a private network namespace")
+    name = f"phemu-{uuid.uuid4().hex[:8]}"
+    if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
+        pytest.skip("ip netns add failed")
+    try:
+        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
+                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
+            if subprocess.run(["ip", "-n", name, *cmd], capture_output=True).returncode != 0:
+                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed")
+        url = "can://udp_multicast/239.74.163.2"
+        ns = ["ip", "netns", "exec", name]
+        emu = subprocess.Popen([*ns, sys.executable, "-m", "controller.cli", "emulate", damped_rig, "--link", url,
+                                "--duration", "4", "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=ENV, cwd=ROOT)
+        ready = json.loads(emu.stdout.readline())
+        assert ready["event"] == "ready" and ready["peer_url"] is None
+        ctl = subprocess.run([*ns, sys.executable, "-c", CAN_CONTROLLER, url], capture_output=True, text=True,
+                             env=ENV, cwd=ROOT, timeout=60)
+        assert ctl.returncode == 0, ctl.stderr
+        seen = json.loads(ctl.stdout.strip().splitlines()[-1])
+        out, err = emu.communicate(timeout=30)
+        assert emu.returncode == 0, err
+        summary = json.loads(out.strip().splitlines()[-1])
+    finally:
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    assert seen["handshake"] and seen["outputs"] == 1 and seen["armed"] and seen["samples"] > 100
+    assert summary["reason"] == "duration" and summary["setpoints_accepted"] > 100
+    assert summary["max_abs_voltage_v"] == pytest.approx(50.0, abs=5250 / 32767)
+    assert summary["link"]["own_dropped"] > 0  # multicast echoes our own frames; the link drops them
