@@ -58,7 +58,7 @@ class Excitation:
     RMS ``amplitude`` N); starting at ``start`` s."""
 
     kind: str = "impulse"
-    node: int = 0  # 0 = the last node (the tip)
+    node: int = 0  # unset: the loader fills in the last node (the tip)
     amplitude: float = 0.1
     duration: float = 1e-3
     frequency: float = 100.0
@@ -398,7 +398,7 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
                 raise r.fail(f"{p}.node", f"node {node} does not exist (the beam has nodes 1..{n_nodes})")
             if "element" in s:
                 raise r.fail(f"{p}.element", "a displacement sensor sits at a node: give 'node', not 'element'")
-        default_fs = 1e-3 if kind == "strain" else 1e-3
+        default_fs = 1e-3  # 1000 microstrain or 1 mm
         sensors.append(Sensor(
             kind=kind, element=el, node=node,
             surface=r.value(s, "surface", p, str, "bottom", choices=("top", "bottom")),

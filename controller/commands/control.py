@@ -87,7 +87,7 @@ def run(args) -> int:
                       output_names=[f"actuator on element {e}" for e in d.meta["actuator_elements"]])
     granted = None
     if args.realtime or args.cpu is not None:
-        from plant_emulator.emulator import realtime
+        from plant_emulator.realtime import realtime
 
         granted = realtime(50 if args.realtime else None, args.cpu, lock=args.realtime)
     ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control))

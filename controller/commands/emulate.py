@@ -72,7 +72,7 @@ def run(args) -> int:
         log.start()
     granted = None
     if args.realtime or args.cpu is not None:
-        from plant_emulator.emulator import realtime
+        from plant_emulator.realtime import realtime
 
         granted = realtime(args.priority if args.realtime else None, args.cpu, lock=args.realtime)
     stopping = []
@@ -93,6 +93,12 @@ def run(args) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         counters = link.counters.as_dict()
+        if link.peer_url:
+            # A pty discards what the peer has not read yet when its master closes: give the
+            # last Status (0 V, disarmed) time to be read.
+            import time
+
+            time.sleep(0.2)
         link.close()
         logged = log.stop() if log is not None else None
     if reason == "link_closed":
