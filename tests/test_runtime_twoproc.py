@@ -160,3 +160,25 @@ def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
     assert s["max_sent_v"] <= 20.0
     assert es is not None and es["max_abs_voltage_v"] <= 20.0
     assert es["setpoints_rejected"]["beyond_limit"] == 0
+
+
+def test_silent_link_ends_in_link_loss():
+    """The emulator frozen (SIGSTOP) sends nothing: after [link] loss_periods = 250 periods (50 ms)
+    without a sample the controller stops with reason link_loss, exit code 3, 0 V sent."""
+    emu, ready = start_emulator("steel-cantilever")
+    ctl = subprocess.Popen([sys.executable, "-m", "controller.cli", "control", "steel-cantilever", "--link",
+                            ready["peer_url"], "--duration", "30", "--json"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
+    try:
+        time.sleep(2.0)
+        assert ctl.poll() is None, ctl.stderr.read()
+        emu.send_signal(signal.SIGSTOP)
+        out, err = ctl.communicate(timeout=15)
+    finally:
+        emu.send_signal(signal.SIGCONT)
+        if ctl.poll() is None:
+            ctl.kill()
+        stop_emulator(emu)
+    assert ctl.returncode == 3, err
+    s = json.loads(out)
+    assert s["reason"] == "link_loss" and s["fault"] and s["stale_cycles"] >= 250
