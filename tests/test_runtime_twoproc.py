@@ -98,7 +98,7 @@ def test_killed_emulator_ends_in_a_clean_fault_exit():
     s = json.loads(out)
     assert s["reason"] in ("link_loss", "link_closed") and s["fault"]
     assert "Traceback" not in err
-    # Link loss is declared after [link] loss_periods = 250 periods = 50 ms without a sample.
+    # Link loss is declared after [link] loss_periods = 1000 periods = 0.2 s without a sample.
     assert took < 5.0
 
 
@@ -138,6 +138,8 @@ rate = 5000.0
 voltage = 20.0
 [link]
 url = "pty"
+watchdog = 0.2
+loss_periods = 1000
 """
 
 
@@ -163,7 +165,7 @@ def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
 
 
 def test_silent_link_ends_in_link_loss():
-    """The emulator frozen (SIGSTOP) sends nothing: after [link] loss_periods = 250 periods (50 ms)
+    """The emulator frozen (SIGSTOP) sends nothing: after [link] loss_periods = 1000 periods (0.2 s)
     without a sample the controller stops with reason link_loss, exit code 3, 0 V sent."""
     emu, ready = start_emulator("steel-cantilever")
     ctl = subprocess.Popen([sys.executable, "-m", "controller.cli", "control", "steel-cantilever", "--link",
@@ -181,4 +183,4 @@ def test_silent_link_ends_in_link_loss():
         stop_emulator(emu)
     assert ctl.returncode == 3, err
     s = json.loads(out)
-    assert s["reason"] == "link_loss" and s["fault"] and s["stale_cycles"] >= 250
+    assert s["reason"] == "link_loss" and s["fault"] and s["stale_cycles"] >= 1000
