@@ -39,7 +39,7 @@ class Options:
     for the sample it expects before it runs without it."""
 
     duration: float = math.inf
-    spin: float = 150e-6
+    spin: float = 60e-6
     wait: float = 0.6
     loss_periods: int = 0  # 0: the design's ([link] loss_periods)
     control: bool = True  # False: estimate only, command 0 V (an uncontrolled run, armed)
@@ -292,9 +292,13 @@ class Controller:
                     if s is not None:
                         pending.append(s)
                 if not pending:
-                    # The sample is late: wait for it within the cycle's budget.
-                    while mono() - deadline < wait_ns:
-                        s = self._absorb(link.recv(0))
+                    # The sample is late: wait for it within the cycle's budget, blocked in the
+                    # kernel (a spinning wait would take the CPU the emulator needs on a small host).
+                    while True:
+                        left = wait_ns - (mono() - deadline)
+                        if left <= 0:
+                            break
+                        s = self._absorb(link.recv(left * 1e-9))
                         if s is not None:
                             pending.append(s)
                             break

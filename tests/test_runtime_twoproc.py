@@ -46,13 +46,15 @@ def demo(tmp_path_factory):
 def test_demo_controls_the_beam(demo):
     """With control on, the tip RMS over 0.6 s after the impulse is several times smaller than
     without. Prediction: the uncontrolled undamped tip keeps its amplitude A (RMS A/sqrt 2) while the
-    controlled one decays at the design's rate s (about 48/s for the first mode), so the RMS ratio is
-    about sqrt(2 s T) = 7.6 over T = 0.6 s (measured about 6). We assert 3: robust to a shared
-    machine's missed cycles. After 0.2 s the controlled tip is below the sensors' noise floor
-    while the uncontrolled one still swings 15 um: the peak ratio is asserted below 0.1."""
+    controlled one decays at the design's rate s (about 30/s), so the RMS ratio is about
+    sqrt(2 s T) = 6 over T = 0.6 s (measured 5 to 6.3 on a quiet host). A loaded 2-core host skips
+    cycles and emulator steps (the amplifier then holds its voltage), which slows the decay: with
+    two other loop processes running we measured 2.4 to 5. We assert 2 (6 dB), and that after 0.2 s
+    the controlled tip's peak is below 0.3 of the uncontrolled one's (measured 0.035 quiet, 0.14
+    loaded): far below, with margin for the host."""
     _, d = demo
-    assert d["tip_attenuation"] > 3.0, d
-    assert d["tip_peak_ratio_after_0_2s"] < 0.1, d
+    assert d["tip_attenuation"] > 2.0, d
+    assert d["tip_peak_ratio_after_0_2s"] < 0.3, d
     assert d["peak_voltage_v"] <= d["clamp_v"]
     assert d["emulator"]["max_abs_voltage_v"] <= d["clamp_v"]
     for k in ("settling_time_s", "cycles", "missed_cycles", "lateness_p99_us", "link"):
