@@ -22,6 +22,8 @@ from firmware_protocol.links import LinkClosed
 from firmware_protocol.messages import (Command, CommandCode, Handshake, Sample, Setpoint, State,
                                         Status)
 
+from plant_emulator.realtime import sleep_until
+
 from .runtime_design import RuntimeDesign
 from .timing import Histogram
 
@@ -228,7 +230,7 @@ class Controller:
         spin_ns = round(o.spin * 1e9)
         wait_ns = round(o.wait * period_ns)
         limit = self._limit
-        mono, sleep = time.monotonic_ns, time.sleep
+        mono = time.monotonic_ns
         log = self.log
         self.window = 0
         reason = "duration"
@@ -273,11 +275,7 @@ class Controller:
                 deadline = t0 + k * period_ns
                 if deadline - t0 > end_ns:
                     break
-                now = mono()
-                if deadline - now > spin_ns:
-                    sleep((deadline - now - spin_ns) * 1e-9)
-                while mono() < deadline:
-                    pass
+                sleep_until(deadline, spin_ns)
                 start = mono()
                 late = start - deadline
                 if late >= period_ns:

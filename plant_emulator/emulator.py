@@ -31,6 +31,7 @@ import numpy as np
 
 from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
+from .realtime import sleep_until
 from .rig import EmulatorConfig, Rig
 from .safety import ARMED, STATE_NAMES, Safety
 from .sensors import SensorBank
@@ -286,11 +287,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
                 reason = "stopped"
                 break
             deadline = t0 + emu.k * period_ns
-            now = mono()
-            if deadline - now > spin_ns:
-                sleep((deadline - now - spin_ns) * 1e-9)
-            while mono() < deadline:
-                pass
+            sleep_until(deadline, spin_ns)
             start = mono()
             late = start - deadline
             if late >= period_ns:  # a whole period or more late: skip, do not burst

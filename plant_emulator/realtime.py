@@ -35,3 +35,15 @@ def realtime(priority: int | None = 50, cpu: int | None = None, lock: bool = Tru
         except (OSError, AttributeError) as exc:
             got["mlockall"] = f"refused: {exc}"
     return got
+
+
+def sleep_until(deadline_ns: int, spin_ns: int) -> None:
+    """Wait for the monotonic clock to reach ``deadline_ns``: sleep until ``spin_ns`` before it
+    (the kernel's wake-up is late by tens of microseconds), then spin the rest."""
+    import time
+
+    now = time.monotonic_ns()
+    if deadline_ns - now > spin_ns:
+        time.sleep((deadline_ns - now - spin_ns) * 1e-9)
+    while time.monotonic_ns() < deadline_ns:
+        pass

@@ -24,7 +24,9 @@ from plant_emulator.sensors import output_matrix
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
        "PYTHONUNBUFFERED": "1"}
-RIG_TEXT = (ROOT / "plant_emulator" / "rigs" / "steel-cantilever.toml").read_text()
+# The built-in rig without its [link] timing lines, which each test sets itself.
+RIG_TEXT = "\n".join(ln for ln in (ROOT / "plant_emulator" / "rigs" / "steel-cantilever.toml").read_text().splitlines()
+                     if not ln.startswith(("watchdog =", "loss_periods =")))
 # Long enough that this test process, on a shared 2-core VM that stalls for tens of ms at times,
 # never trips it while streaming; short enough that a deliberate silence does within the waits.
 WATCHDOG = 0.25
