@@ -186,3 +186,20 @@ def test_silent_link_ends_in_link_loss():
     assert ctl.returncode == 3, err
     s = json.loads(out)
     assert s["reason"] == "link_loss" and s["fault"] and s["stale_cycles"] >= 1000
+
+
+def test_mismatched_amplifier_is_refused(tmp_path):
+    """The emulator serves the built-in rig (4200 V clamp); a controller whose rig says 20 V must
+    refuse it at the handshake (exit 2, both values named) and leave it disarmed."""
+    rig = tmp_path / "aggressive.toml"
+    rig.write_text(AGGRESSIVE.replace("weighting = 1e-4", "weighting = 50.0"))
+    emu, ready = start_emulator("steel-cantilever")
+    try:
+        proc = subprocess.run([sys.executable, "-m", "controller.cli", "control", str(rig), "--link", ready["peer_url"],
+                               "--duration", "1"], capture_output=True, text=True, timeout=60, cwd=ROOT, env=ENV)
+    finally:
+        es = stop_emulator(emu)
+    assert proc.returncode == 2, proc.stderr
+    assert "does not match" in proc.stderr and "4200 V" in proc.stderr and "20 V" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert es["commands"].get("ARM", 0) == 0 and es["max_abs_voltage_v"] == 0.0
