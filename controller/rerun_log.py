@@ -98,6 +98,12 @@ class RingLog:
         }
         for path, ns in names.items():
             rr.log(path, rr.SeriesLines(names=ns), static=True, recording=self.rec)
+        # The sender thread competes with the loop for the GIL; a short switch interval (the default
+        # is 5 ms) bounds how long it can hold the loop off.
+        import sys
+
+        self._old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._old_switch, 1e-4))
         self._thread.start()
 
     def row(self, device_time_us: int, readings, x, v_cmd, v_sent, window: int, late_ns: int,
@@ -141,8 +147,11 @@ class RingLog:
 
     def close(self, timeout: float = 10.0) -> dict:
         """Stop the sender, ship the rest, flush; returns counts."""
+        import sys
+
         self._stop.set()
         self._thread.join(timeout)
+        sys.setswitchinterval(self._old_switch)
         try:
             self.rec.flush(timeout_sec=timeout)
         except TypeError:  # older signature
