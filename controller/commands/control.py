@@ -73,8 +73,19 @@ def run(args) -> int:
         raise UsageError(f"refusing to arm: {problem}; change R, the modes or the rate, or pass --force")
     if args.duration <= 0:
         raise UsageError("--duration must be positive")
+    url = args.link
+    if url == "auto":
+        from firmware_protocol.links.url import vcan0_up
+
+        if not vcan0_up():
+            raise UsageError("--link auto needs SocketCAN vcan0 up; for a pty give the emulator's peer path "
+                             "(serial:///dev/pts/N, printed in its ready line)")
+        url = "can://socketcan/vcan0"
+    if url == "pty":
+        raise UsageError("a pty is served by the amplifier side (piezohil emulate --link pty); give the path "
+                         "it prints: --link serial:///dev/pts/N")
     try:
-        link = open_link(args.link, role="controller", node=int(d.meta.get("node_id", 1)))
+        link = open_link(url, role="controller", node=int(d.meta.get("node_id", 1)))
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot open link {args.link!r}: {exc}") from None
     log = None
