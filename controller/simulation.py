@@ -101,7 +101,7 @@ def _pulse_contributions(A: np.ndarray, bf: np.ndarray, load: Load, dt: float, n
     t0, t1 = load.start, load.start + load.duration
     out: dict[int, np.ndarray] = {}
     k0, k1 = int(np.floor(t0 / dt + 1e-12)), int(np.ceil(t1 / dt - 1e-12))
-    full_Ad, full_G = None, None
+    full_G = None
     for k in range(k0, min(k1, n_steps)):
         a = max(t0 - k * dt, 0.0)
         b = min(t1 - k * dt, dt)

@@ -11,7 +11,7 @@ import can
 
 from . import layout as L
 from .counters import Counters
-from .messages import Handshake, Message
+from .messages import Message
 from .payload import PayloadDecoder, PayloadEncoder
 from .scaling import ChannelScales
 

@@ -33,7 +33,7 @@ from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
 from .realtime import sleep_until
 from .rig import EmulatorConfig, Rig
-from .safety import ARMED, STATE_NAMES, Safety
+from .safety import ARMED, Safety
 from .sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard
@@ -266,7 +266,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
     hb_seq = 0
     reason = "duration"
     send, recv_all = link.send, link.recv_all
-    mono, sleep, wall = time.monotonic_ns, time.sleep, time.time
+    mono, wall = time.monotonic_ns, time.time
 
     def status() -> Status:
         nonlocal hb_seq

@@ -14,7 +14,7 @@ from firmware_protocol.scaling import ChannelScales
 from firmware_protocol.serial_codec import SerialCodec
 
 
-from codec_helpers import KINDS, PEER, make_codec, pair, transfer  # noqa: E402,F401
+from codec_helpers import pair, transfer
 
 
 def feed(rx, frames):

@@ -14,10 +14,9 @@ from firmware_protocol import layout as L
 from firmware_protocol.messages import (Command, CommandCode, Handshake, InputChannel, InputKind,
                                         OutputChannel, Sample, Setpoint, State, Status)
 from firmware_protocol.payload import float32
-from firmware_protocol.scaling import ChannelScales
 
 
-from codec_helpers import KINDS, PEER, make_codec, pair, transfer  # noqa: E402,F401
+from codec_helpers import KINDS, pair, transfer
 
 EXAMPLES = 60
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)

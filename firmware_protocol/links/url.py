@@ -11,7 +11,6 @@
 """
 from __future__ import annotations
 
-import os
 from urllib.parse import parse_qsl, urlencode
 
 from ..scaling import ChannelScales
