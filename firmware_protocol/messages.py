@@ -47,6 +47,8 @@ class CommandCode(enum.IntEnum):
     IMPULSE = 16  #: rectangular force pulse: ``amplitude`` N for ``duration`` s at ``node``
     SINE = 17  #: ``amplitude`` N sine at ``frequency`` Hz at ``node`` for ``duration`` s (0 = until stopped)
     STOP_EXCITATION = 18
+    CHIRP = 19  #: ``amplitude`` N linear sweep from 0 Hz to ``frequency`` Hz over ``duration`` s (> 0)
+    RANDOM = 20  #: band-limited Gaussian force of RMS ``amplitude`` N below ``frequency`` Hz for ``duration`` s
 
 
 class InputKind(enum.IntEnum):

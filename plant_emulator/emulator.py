@@ -141,15 +141,26 @@ class Emulator:
             s.estop()
         elif code == 4:
             s.clear_fault()
-        elif code in (16, 17):  # IMPULSE, SINE
+        elif code in (16, 17, 19, 20):  # IMPULSE, SINE, CHIRP, RANDOM
             node = node or self.rig.excitation_node
             if not 1 <= node <= self.truth.n_nodes:
                 self.stats.unknown_commands += 1
                 return False
             if code == 16:
                 src = exmod.Impulse(node, amplitude, now, duration if duration > 0 else self.rig.excitation.duration)
-            else:
+            elif code == 17:
                 src = exmod.Sine(node, amplitude, now, duration if duration > 0 else math.inf, frequency)
+            elif code == 19:
+                if duration <= 0 or frequency <= 0:
+                    self.stats.unknown_commands += 1
+                    return False
+                src = exmod.Chirp(node, amplitude, now, duration, 0.0, frequency)
+            else:
+                if frequency <= 0 or frequency >= 0.5 * self.rate:
+                    self.stats.unknown_commands += 1
+                    return False
+                src = exmod.Random(node, amplitude, now, duration if duration > 0 else math.inf, frequency,
+                                   self.dt, self.config.seed + self.excitation.started)
             self.excitation.add(src)
         elif code == 18:  # STOP_EXCITATION
             self.excitation.stop()

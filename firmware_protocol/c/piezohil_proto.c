@@ -150,7 +150,7 @@ int php_status_decode_page(const uint8_t *buf, size_t len, php_status_t *s) {
 }
 
 /* ---- command ---- */
-static int command_code_valid(uint8_t c) { return (c >= 1 && c <= 5) || (c >= 16 && c <= 18); }
+static int command_code_valid(uint8_t c) { return (c >= 1 && c <= 5) || (c >= 16 && c <= 20); }
 size_t php_command_encode(const php_command_t *c, uint8_t *out) {
     out[0] = c->code; out[1] = c->node;
     put16(out + 2, (uint16_t)c->amplitude); put16(out + 4, c->frequency); put16(out + 6, c->duration);
