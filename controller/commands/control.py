@@ -11,6 +11,7 @@ import json
 import math
 import signal
 import sys
+import time
 
 
 def register(sub) -> None:
@@ -30,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--faults", metavar="SPEC", default=None,
+                   help="inject faults into what this side sends, e.g. loss=0.01,flip=1e-4,die=5 "
+                        "(see firmware_protocol.faults; for tests and soaks, never on a bench)")
     p.set_defaults(func=run)
 
 
@@ -41,10 +45,57 @@ def load_design(ref: str, rate: float | None):
 
     p = Path(ref)
     if p.suffix == ".npz" or (p.is_file() and p.read_bytes()[:2] == b"PK"):
-        return rd.RuntimeDesign.load(p)
+        try:
+            d = rd.RuntimeDesign.load(p)
+        except rd.DesignFileError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as exc:
+            # RuntimeDesign.load lets these out for some malformed files (found by
+            # tests/test_fuzz_design.py): still a bad file, not a crash.
+            raise rd.DesignFileError(f"{p}: not a usable design file ({type(exc).__name__}: {exc})") from None
+        check_meta(d, p)
+        return d
     from plant_emulator import rig as rigmod
 
     return rd.build(rigmod.load(ref), rate)
+
+
+def check_meta(d, path) -> None:
+    """The metadata this command and the loop read beyond what ``RuntimeDesign.load`` checks;
+    DesignFileError naming the field (a hand-edited or foreign file must not crash after arming)."""
+    from numbers import Real
+
+    from controller.runtime_design import DesignFileError
+
+    m = d.meta
+
+    def bad(problem: str):
+        return DesignFileError(f"{path}: {problem}")
+
+    rate = m.get("rate_hz")
+    if not (isinstance(rate, Real) and not isinstance(rate, bool) and rate > 0):
+        raise bad("metadata rate_hz must be a positive number")
+    kinds, fs = m.get("sensor_kinds"), m.get("sensor_full_scale")
+    if not (isinstance(kinds, list) and all(k in ("strain", "displacement") for k in kinds)):
+        raise bad("metadata sensor_kinds must list 'strain'/'displacement'")
+    if not (isinstance(fs, list) and len(fs) == len(kinds)
+            and all(isinstance(x, Real) and not isinstance(x, bool) and x > 0 for x in fs)):
+        raise bad("metadata sensor_full_scale must be positive numbers, one per sensor")
+    for key in ("node_id", "loss_periods"):
+        v = m.get(key, 1)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if key == "node_id" else 1)):
+            raise bad(f"metadata {key} must be a whole number")
+    st = m.get("stability", {})
+    if not (isinstance(st, dict) and all(isinstance(v, dict) and isinstance(v.get("radius", 0.0), Real)
+                                         and isinstance(v.get("controlled_radius", 0.0), Real)
+                                         for v in st.values())):
+        raise bad("metadata stability must be a table of tables with numeric radii")
+    for key in ("sensor_places", "actuator_elements"):
+        if key in m and not isinstance(m[key], list):
+            raise bad(f"metadata {key} must be a list")
+    ex = m.get("excitation", {})
+    if not (isinstance(ex, dict) and all(isinstance(v, Real) for v in ex.values())):
+        raise bad("metadata excitation must be a table of numbers")
 
 
 def stability_problem(d) -> str | None:
@@ -88,6 +139,14 @@ def run(args) -> int:
         link = open_link(url, role="controller", node=int(d.meta.get("node_id", 1)))
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot open link {args.link!r}: {exc}") from None
+    if args.faults:
+        from firmware_protocol import faults
+
+        try:
+            link = faults.wrap(link, args.faults)
+        except ValueError as exc:
+            link.close()
+            raise UsageError(f"--faults: {exc}") from None
     log = None
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog
@@ -116,6 +175,7 @@ def run(args) -> int:
             on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex["node"], amplitude=args.impulse,  # noqa: E731
                                            duration=ex["duration"])
         ctl.run(stop=lambda: bool(stopping), on_start=on_start)
+        ended = time.monotonic()  # after safe_stop: CLOCK_MONOTONIC, comparable across processes
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -123,7 +183,10 @@ def run(args) -> int:
         link.close()
     out = ctl.summary()
     out["realtime"] = granted
+    out["ended_monotonic_s"] = ended
     out["log"] = logged
+    if hasattr(link, "faults"):
+        out["faults_injected"] = link.faults.as_dict()
     if args.json:
         print(json.dumps(out, indent=2))
     else:
