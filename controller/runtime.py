@@ -236,7 +236,7 @@ class Controller:
         reason = "duration"
         end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
         since_sample = 0
-        loss_periods = o.loss_periods or int(d.meta.get("loss_periods", 250))
+        loss_periods = o.loss_periods or int(d.meta.get("loss_periods", 1000))
         # Collect before arming: a full collection takes longer than the amplifier's watchdog.
         gc.collect()
         gc.freeze()

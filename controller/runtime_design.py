@@ -121,18 +121,46 @@ class RuntimeDesign:
             raise bad("array shapes are inconsistent")
         if np.any(clamp <= 0):
             raise bad("clamps must be positive")
-        iv = int(arrays["interval_steps"])
-        if iv < 1:
-            raise bad("interval_steps must be at least 1")
-        for key in ("dt", "sensor_kinds", "sensor_full_scale"):
-            if key not in meta:
-                raise bad(f"metadata lacks {key!r}")
-        if not (isinstance(meta["dt"], (int, float)) and meta["dt"] > 0):
-            raise bad("dt must be positive")
-        if len(meta["sensor_kinds"]) != C.shape[0]:
-            raise bad("sensor list does not match C")
+        ivs = arrays["interval_steps"]
+        if ivs.shape != () or ivs.dtype.kind not in "iu" or int(ivs) < 1:
+            raise bad("interval_steps must be one integer, at least 1")
+        iv = int(ivs)
+        _check_meta(meta, C.shape[0], B.shape[1], bad)
         return cls(A.astype(float), B.astype(float), C.astype(float), L.astype(float), K.astype(float),
                    clamp.astype(float), iv, meta)
+
+
+def _check_meta(meta: dict, p: int, m: int, bad) -> None:
+    """The metadata the runtime reads, checked field by field (a design file is user input)."""
+    def num(key, positive=True):
+        v = meta.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (positive and v <= 0):
+            raise bad(f"metadata {key!r} must be a {'positive ' if positive else ''}number, got {v!r}")
+
+    def seq(key, n, ok, what):
+        v = meta.get(key)
+        if not isinstance(v, list) or len(v) != n or not all(ok(x) for x in v):
+            raise bad(f"metadata {key!r} must be a list of {n} {what}, got {v!r}")
+
+    is_int = lambda x: isinstance(x, int) and not isinstance(x, bool)  # noqa: E731
+    is_pos = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) and x > 0  # noqa: E731
+    num("dt")
+    num("rate_hz")
+    seq("sensor_kinds", p, lambda x: x in ("strain", "displacement"), '"strain"/"displacement"')
+    seq("sensor_full_scale", p, is_pos, "positive numbers")
+    seq("sensor_places", p, is_int, "integers")
+    seq("actuator_elements", m, is_int, "integers")
+    for key in ("node_id", "loss_periods"):
+        v = meta.get(key)
+        if not is_int(v) or not (0 <= v <= 15 if key == "node_id" else v > 0):
+            raise bad(f"metadata {key!r} out of range: {v!r}")
+    ex = meta.get("excitation")
+    if not (isinstance(ex, dict) and is_int(ex.get("node")) and all(
+            isinstance(ex.get(k), (int, float)) and not isinstance(ex.get(k), bool) for k in ("amplitude", "duration"))):
+        raise bad(f"metadata 'excitation' must hold node, amplitude and duration, got {ex!r}")
+    st = meta.get("stability")
+    if not (isinstance(st, dict) and isinstance(st.get("design"), dict)):
+        raise bad("metadata 'stability' is missing its design verdict")
 
 
 # ---------------------------------------------------------------------- building

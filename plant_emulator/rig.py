@@ -102,14 +102,14 @@ class Limits:
 class Link:
     """How controller and amplifier talk: a link URL (see firmware_protocol) and node id.
     ``loss_periods``: loop periods without a sample before the controller declares the link lost
-    and stops (250 = 50 ms at 5 kHz). ``watchdog`` [s]: the amplifier drives 0 V and faults when no
-    valid setpoint arrives within it. Both defaults suit a shared, non-real-time host; tighten them
-    on a real-time one."""
+    and stops (1000 = 0.2 s at 5 kHz). ``watchdog`` [s]: the amplifier drives 0 V and faults when
+    no valid setpoint arrives within it (0.2 s). Both defaults are generous, for a shared,
+    non-real-time host that stalls for tens of milliseconds; tighten them on a real-time one."""
 
     url: str = "auto"
     node_id: int = 1
-    loss_periods: int = 250
-    watchdog: float = 0.05
+    loss_periods: int = 1000
+    watchdog: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -525,12 +525,21 @@ def _emulator_config(r: _Reader, t: dict) -> EmulatorConfig:
 
 def _check_restrained(rig: Rig, r: _Reader) -> None:
     """A beam held only in y at one node (or only in theta) still has a rigid-body mode."""
+    import numpy as np
+
     from .beam import build
 
-    model = build(rig.beam)
-    Kf = model.K_free
-    # Rank test on the stiffness: a mechanism gives a zero eigenvalue.
-    eig = __import__("numpy").linalg.eigvalsh(Kf)
+    try:
+        with np.errstate(all="raise"):
+            model = build(rig.beam)
+            Kf, Mf = model.K_free, model.M_free
+            if not (np.all(np.isfinite(Kf)) and np.all(np.isfinite(Mf))):
+                raise FloatingPointError("non-finite matrix")
+            # Rank test on the stiffness: a mechanism gives a zero eigenvalue.
+            eig = np.linalg.eigvalsh(Kf)
+    except (FloatingPointError, OverflowError, ZeroDivisionError, np.linalg.LinAlgError) as exc:
+        raise r.fail("beam", f"the beam's numbers are out of range for the FE model ({exc}): check the "
+                             "lengths, thicknesses, moduli and densities") from None
     if eig[0] <= 1e-9 * eig[-1]:
         raise r.fail("support", "the supports leave a rigid-body motion (the beam can move or turn "
                                 "freely); restrain more DOFs")

@@ -3,11 +3,9 @@ missing, extra, mistyped or misshapen arrays, NaN/inf values and wrong metadata.
 ``DesignFileError`` may come out of ``RuntimeDesign.load`` (or a design that passes its checks); through
 ``piezohil control BAD.npz --link ...``: exit code 2, one line on stderr, no traceback.
 
-Known bug (found here, in ``controller/runtime_design.py``, not fixed there: not this suite's file):
-a non-scalar or non-integer ``interval_steps`` and a ``sensor_kinds`` that is not a list raise
-TypeError/ValueError out of ``RuntimeDesign.load``. The ``control`` command now turns them (and the
-metadata the loop reads that the loader does not check) into exit code 2; the in-process cases are
-``xfail(strict=True)`` so the suite notices when the loader is fixed. Input counts in each docstring.
+Found here and fixed in ``RuntimeDesign.load``: a non-scalar or non-integer ``interval_steps`` and a
+``sensor_kinds`` that is not a list used to raise TypeError/ValueError; the loader now checks every
+metadata field the runtime reads. Input counts in each docstring.
 """
 from __future__ import annotations
 
@@ -192,12 +190,13 @@ def _known(good, case):
     return npz({**arrays, **v})
 
 
-@pytest.mark.xfail(strict=True, raises=(TypeError, ValueError),
-                   reason="bug in RuntimeDesign.load: TypeError/ValueError escape (control turns them into exit 2)")
 @pytest.mark.parametrize("case", sorted(KNOWN_BUGS))
-def test_known_loader_bugs(good, tmp_path, case):
-    """4 cases the loader does not catch (see the module docstring)."""
-    assert load_bytes(tmp_path, _known(good, case)) is None
+def test_former_loader_bugs(good, tmp_path, case):
+    """4 cases the loader once let through as TypeError/ValueError; now each is a DesignFileError."""
+    p = tmp_path / "bad.npz"
+    p.write_bytes(_known(good, case))
+    with pytest.raises(DesignFileError):
+        RuntimeDesign.load(p)
 
 
 def test_control_exits_2_without_traceback_on_bad_design_files(good, tmp_path):
