@@ -187,7 +187,10 @@ class _BitFlipper:
         if self.p >= 1:
             return 0
         u = self.rng.random()
-        return int(math.log1p(-u) / self._log1p)  # failures before the next success
+        if not self._log1p:  # p below double resolution: the next flip is beyond any stream
+            return math.inf
+        g = math.log1p(-u) / self._log1p  # failures before the next success
+        return int(g) if math.isfinite(g) else math.inf
 
     def positions(self, nbits: int) -> list[int]:
         """Bit positions to flip among the next ``nbits`` bits."""
