@@ -410,7 +410,7 @@ class Study:
 
 
 def run(out: Path | None, figures: bool = True, progress: bool = True) -> tuple[list[Table], float]:
-    """Run every study; figures are drawn by a second process while the first computes."""
+    """Run every study; figures are drawn by two worker processes while this one computes."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -418,7 +418,7 @@ def run(out: Path | None, figures: bool = True, progress: bool = True) -> tuple[
 
     t0 = time.perf_counter()
     bar = tqdm(total=Study.N_CASES, desc="study paper", unit="run", disable=not progress, leave=False)
-    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) if figures else None
+    pool = ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork")) if figures else None
     try:
         st = Study(out, figures, bar, pool)
         st.run_all()
