@@ -22,6 +22,8 @@ from firmware_protocol.links import LinkClosed
 from firmware_protocol.messages import (Command, CommandCode, Handshake, Sample, Setpoint, State,
                                         Status)
 
+from plant_emulator.realtime import sleep_until
+
 from .runtime_design import RuntimeDesign
 from .timing import Histogram
 
@@ -39,7 +41,7 @@ class Options:
     for the sample it expects before it runs without it."""
 
     duration: float = math.inf
-    spin: float = 150e-6
+    spin: float = 60e-6
     wait: float = 0.6
     loss_periods: int = 0  # 0: the design's ([link] loss_periods)
     control: bool = True  # False: estimate only, command 0 V (an uncontrolled run, armed)
@@ -108,6 +110,10 @@ class Controller:
     def __init__(self, d: RuntimeDesign, link, log=None, options: Options | None = None):
         self.d, self.link, self.log = d, link, log
         self.o = options or Options()
+        if link is not None and hasattr(link, "write_timeout"):
+            # A peer that stops reading must cost the loop at most half a period, not block it:
+            # what does not fit is dropped (the receiver resynchronises on the next frame).
+            link.write_timeout = 0.5 * d.dt
         self.stats = Stats()
         S, m = d.n_states, d.n_outputs
         self.x = np.zeros(S)  # predicted state for the next sample instant
@@ -224,13 +230,13 @@ class Controller:
         spin_ns = round(o.spin * 1e9)
         wait_ns = round(o.wait * period_ns)
         limit = self._limit
-        mono, sleep = time.monotonic_ns, time.sleep
+        mono = time.monotonic_ns
         log = self.log
         self.window = 0
         reason = "duration"
         end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
         since_sample = 0
-        loss_periods = o.loss_periods or int(d.meta.get("loss_periods", 250))
+        loss_periods = o.loss_periods or int(d.meta.get("loss_periods", 1000))
         # Collect before arming: a full collection takes longer than the amplifier's watchdog.
         gc.collect()
         gc.freeze()
@@ -275,11 +281,7 @@ class Controller:
                 deadline = t0 + k * period_ns
                 if deadline - t0 > end_ns:
                     break
-                now = mono()
-                if deadline - now > spin_ns:
-                    sleep((deadline - now - spin_ns) * 1e-9)
-                while mono() < deadline:
-                    pass
+                sleep_until(deadline, spin_ns)
                 start = mono()
                 late = start - deadline
                 if late >= period_ns:
@@ -294,9 +296,13 @@ class Controller:
                     if s is not None:
                         pending.append(s)
                 if not pending:
-                    # The sample is late: wait for it within the cycle's budget.
-                    while mono() - deadline < wait_ns:
-                        s = self._absorb(link.recv(0))
+                    # The sample is late: wait for it within the cycle's budget, blocked in the
+                    # kernel (a spinning wait would take the CPU the emulator needs on a small host).
+                    while True:
+                        left = wait_ns - (mono() - deadline)
+                        if left <= 0:
+                            break
+                        s = self._absorb(link.recv(left * 1e-9))
                         if s is not None:
                             pending.append(s)
                             break

@@ -31,8 +31,9 @@ import numpy as np
 
 from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
+from .realtime import sleep_until
 from .rig import EmulatorConfig, Rig
-from .safety import ARMED, STATE_NAMES, Safety
+from .safety import ARMED, Safety
 from .sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard
@@ -74,7 +75,8 @@ class Stats:
 
 
 class Emulator:
-    """The device: built from a rig, stepped with :meth:`step` (or :meth:`step_with`)."""
+    """The device: built from a rig, fed with :meth:`command` and :attr:`safety`, read with
+    :meth:`readings`, advanced with :meth:`step` (or :meth:`skip` when the loop ran late)."""
 
     def __init__(self, rig: Rig, options: Options | None = None, config: EmulatorConfig | None = None):
         self.rig = rig
@@ -139,15 +141,26 @@ class Emulator:
             s.estop()
         elif code == 4:
             s.clear_fault()
-        elif code in (16, 17):  # IMPULSE, SINE
+        elif code in (16, 17, 19, 20):  # IMPULSE, SINE, CHIRP, RANDOM
             node = node or self.rig.excitation_node
             if not 1 <= node <= self.truth.n_nodes:
                 self.stats.unknown_commands += 1
                 return False
             if code == 16:
                 src = exmod.Impulse(node, amplitude, now, duration if duration > 0 else self.rig.excitation.duration)
-            else:
+            elif code == 17:
                 src = exmod.Sine(node, amplitude, now, duration if duration > 0 else math.inf, frequency)
+            elif code == 19:
+                if duration <= 0 or frequency <= 0:
+                    self.stats.unknown_commands += 1
+                    return False
+                src = exmod.Chirp(node, amplitude, now, duration, 0.0, frequency)
+            else:
+                if frequency <= 0 or frequency >= 0.5 * self.rate:
+                    self.stats.unknown_commands += 1
+                    return False
+                src = exmod.Random(node, amplitude, now, duration if duration > 0 else math.inf, frequency,
+                                   self.dt, self.config.seed + self.excitation.started)
             self.excitation.add(src)
         elif code == 18:  # STOP_EXCITATION
             self.excitation.stop()
@@ -230,38 +243,6 @@ class Emulator:
         }
 
 
-def realtime(priority: int | None = 50, cpu: int | None = None, lock: bool = True) -> dict:
-    """Ask for real-time treatment: SCHED_FIFO at ``priority`` (None: leave the policy),
-    pinning to ``cpu`` and locked memory. Each is tried on its own and reported as granted
-    (True) or why not."""
-    import ctypes
-    import os
-
-    got: dict = {}
-    if priority is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            got["sched_fifo"] = priority
-        except (OSError, AttributeError) as exc:
-            got["sched_fifo"] = f"refused: {exc}"
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-            got["cpu"] = cpu
-        except (OSError, ValueError) as exc:
-            got["cpu"] = f"refused: {exc}"
-    if lock:
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            MCL_CURRENT, MCL_FUTURE = 1, 2
-            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
-            got["mlockall"] = True
-        except (OSError, AttributeError) as exc:
-            got["mlockall"] = f"refused: {exc}"
-    return got
-
-
 def _f32(x: float) -> float:
     """``x`` rounded to float32, as the handshake carries it (so both ends agree exactly)."""
     return float(np.float32(x))
@@ -296,7 +277,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
     hb_seq = 0
     reason = "duration"
     send, recv_all = link.send, link.recv_all
-    mono, sleep, wall = time.monotonic_ns, time.sleep, time.time
+    mono, wall = time.monotonic_ns, time.time
 
     def status() -> Status:
         nonlocal hb_seq
@@ -317,11 +298,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
                 reason = "stopped"
                 break
             deadline = t0 + emu.k * period_ns
-            now = mono()
-            if deadline - now > spin_ns:
-                sleep((deadline - now - spin_ns) * 1e-9)
-            while mono() < deadline:
-                pass
+            sleep_until(deadline, spin_ns)
             start = mono()
             late = start - deadline
             if late >= period_ns:  # a whole period or more late: skip, do not burst

@@ -124,8 +124,19 @@ def run(args) -> int:
         raise UsageError(f"refusing to arm: {problem}; change R, the modes or the rate, or pass --force")
     if args.duration <= 0:
         raise UsageError("--duration must be positive")
+    url = args.link
+    if url == "auto":
+        from firmware_protocol.links.url import vcan0_up
+
+        if not vcan0_up():
+            raise UsageError("--link auto needs SocketCAN vcan0 up; for a pty give the emulator's peer path "
+                             "(serial:///dev/pts/N, printed in its ready line)")
+        url = "can://socketcan/vcan0"
+    if url == "pty":
+        raise UsageError("a pty is served by the amplifier side (piezohil emulate --link pty); give the path "
+                         "it prints: --link serial:///dev/pts/N")
     try:
-        link = open_link(args.link, role="controller", node=int(d.meta.get("node_id", 1)))
+        link = open_link(url, role="controller", node=int(d.meta.get("node_id", 1)))
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot open link {args.link!r}: {exc}") from None
     if args.faults:
@@ -146,7 +157,7 @@ def run(args) -> int:
                       output_names=[f"actuator on element {e}" for e in d.meta["actuator_elements"]])
     granted = None
     if args.realtime or args.cpu is not None:
-        from plant_emulator.emulator import realtime
+        from plant_emulator.realtime import realtime
 
         granted = realtime(50 if args.realtime else None, args.cpu, lock=args.realtime)
     ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control))

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
-import sys
 
 
 def register(sub) -> None:
@@ -109,6 +109,8 @@ def run(args) -> int:
             link.close()
             raise UsageError(f"--faults: {exc}") from None
     log = None
+    # The log (and rerun's own threads) start before any real-time request, so they stay at
+    # normal priority: the loop preempts them, never the other way round.
     if args.rrd or args.recording_id:
         from plant_emulator.truth_log import TruthLog
 
@@ -120,7 +122,7 @@ def run(args) -> int:
         trace = emu.recorder = OutputTrace(emu.recorder)
     granted = None
     if args.realtime or args.cpu is not None:
-        from plant_emulator.emulator import realtime
+        from plant_emulator.realtime import realtime
 
         granted = realtime(args.priority if args.realtime else None, args.cpu, lock=args.realtime)
     stopping = []
@@ -130,9 +132,9 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     ready = {"event": "ready", "rig": r.name, "link": link.url or url, "peer_url": link.peer_url,
-             "rate_hz": emu.rate, "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
+             "rate_hz": int(emu.rate), "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
              "outputs": len(emu.clamp), "inputs": len(emu.sensors.sensors), "clamp_v": emu.clamp,
-             "pid": __import__("os").getpid(), "rrd": args.rrd, "recording_id": args.recording_id, "realtime": granted}
+             "pid": os.getpid(), "rrd": args.rrd, "recording_id": args.recording_id, "realtime": granted}
     print(json.dumps(ready), flush=True)
     code = 0
     try:
@@ -141,6 +143,12 @@ def run(args) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         counters = link.counters.as_dict()
+        if link.peer_url:
+            # A pty discards what the peer has not read yet when its master closes: give the
+            # last Status (0 V, disarmed) time to be read.
+            import time
+
+            time.sleep(0.2)
         link.close()
         logged = log.stop() if log is not None else None
     if reason == "link_closed":
