@@ -184,8 +184,13 @@ class _BitFlipper:
         self.gap = self._draw() if p > 0 else math.inf
 
     def _draw(self) -> float:
-        """Failures before the next success (a float: inf when p is too small to matter)."""
         if self.p >= 1:
+            return 0
+        u = self.rng.random()
+        if not self._log1p:  # p below double resolution: the next flip is beyond any stream
+            return math.inf
+        g = math.log1p(-u) / self._log1p  # failures before the next success
+        return int(g) if math.isfinite(g) else math.inf
 
     def positions(self, nbits: int) -> list[int]:
         """Bit positions to flip among the next ``nbits`` bits."""
