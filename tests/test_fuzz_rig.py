@@ -15,7 +15,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -148,15 +147,6 @@ def mutant(seed: int) -> str:
     return text
 
 
-#: Known bug (found here, in plant_emulator/rig.py, not fixed: not this suite's file): a beam
-#: segment thickness of about 1e100 or more passes the field checks and then overflows in the
-#: restraint check's FE build (OverflowError, or LinAlgError from eigvals), so ``piezohil rig``
-#: prints a traceback. Tolerated here (and counted) so the fuzzing goes on; pinned by
-#: ``test_known_rig_loader_bug_huge_thickness``.
-KNOWN_BUGS = (OverflowError, np.linalg.LinAlgError)
-KNOWN_SEEN: list[str] = []
-
-
 def load_or_rig_error(text: str) -> str:
     try:
         rigmod.loads(text, source="fuzz.toml")
@@ -164,9 +154,6 @@ def load_or_rig_error(text: str) -> str:
     except rigmod.RigError as exc:
         assert str(exc).startswith("fuzz.toml")
         return "error"
-    except KNOWN_BUGS as exc:
-        KNOWN_SEEN.append(type(exc).__name__)
-        return "known bug"
 
 
 # ---------------------------------------------------------------------- in-process
@@ -211,8 +198,9 @@ def test_values_of_every_type_in_every_field(data):
     load_or_rig_error(dumps(doc))
 
 
-@pytest.mark.xfail(strict=True, raises=KNOWN_BUGS, reason="bug in rig.py: huge thickness overflows the restraint check")
-def test_known_rig_loader_bug_huge_thickness():
+def test_former_rig_loader_bug_huge_thickness():
+    """Found by this fuzzing and fixed in rig.py: a thickness of about 1e100 or more overflowed in
+    the restraint check's FE build (OverflowError / LinAlgError, a traceback from ``piezohil rig``)."""
     text = SOURCES["steel-cantilever"].replace("thickness = 0.0021", "thickness = 1e300", 1)
     with pytest.raises(rigmod.RigError):
         rigmod.loads(text, source="fuzz.toml")
