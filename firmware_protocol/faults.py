@@ -130,7 +130,7 @@ def parse_spec(text: str) -> FaultSpec:
             elif key == "seed":
                 s.seed = int(val)
             else:
-                raise ValueError(f"unknown fault (known: loss, burst, flip, dup, reorder, delay, jitter, "
+                raise ValueError("unknown fault (known: loss, burst, flip, dup, reorder, delay, jitter, "
                                  "die, die_after, die_mode, seed)")
         except ValueError as exc:
             raise ValueError(f"fault spec item {item!r}: {exc}") from None
