@@ -30,6 +30,8 @@ def register(sub) -> None:
     p.add_argument("--force", action="store_true", help="arm even when the stability check fails")
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    p.add_argument("--spin-us", type=float, default=60.0, metavar="US",
+                   help="spin this long before each deadline instead of sleeping (default 60)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--faults", metavar="SPEC", default=None,
                    help="inject faults into what this side sends, e.g. loss=0.01,flip=1e-4,die=5 "
@@ -160,7 +162,8 @@ def run(args) -> int:
         from plant_emulator.realtime import realtime
 
         granted = realtime(50 if args.realtime else None, args.cpu, lock=args.realtime)
-    ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control))
+    ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control,
+                                                           spin=max(0.0, args.spin_us) * 1e-6))
     stopping: list[int] = []
     old = {s: signal.signal(s, lambda n, f: stopping.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
