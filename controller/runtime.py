@@ -28,7 +28,7 @@ from .runtime_design import RuntimeDesign
 from .timing import Histogram
 
 #: Exit reasons that are faults (non-zero exit code).
-FAULTS = ("link_loss", "link_closed", "amplifier_fault", "law_error", "not_armed", "handshake")
+FAULTS = ("link_loss", "link_closed", "amplifier_fault", "law_error", "not_armed", "handshake", "saturated")
 
 
 class ControlError(RuntimeError):
@@ -45,6 +45,10 @@ class Options:
     wait: float = 0.6
     loss_periods: int = 0  # 0: the design's ([link] loss_periods)
     control: bool = True  # False: estimate only, command 0 V (an uncontrolled run, armed)
+    #: Stop (a fault) when every command for this long [s] had to be clamped: a loop that only
+    #: saturates is not controlling the beam (unstable, a plant unlike the design, or more delay
+    #: than the design tolerates). 0 disables the guard.
+    saturation_time: float = 0.1
 
 
 @dataclass
@@ -236,6 +240,8 @@ class Controller:
         reason = "duration"
         end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
         since_sample = 0
+        clamped_run = 0
+        saturation_cycles = math.inf if not o.saturation_time else max(1, round(o.saturation_time / d.dt))
         loss_periods = o.loss_periods or int(d.meta.get("loss_periods", 1000))
         # Collect before arming: a full collection takes longer than the amplifier's watchdog.
         gc.collect()
@@ -329,6 +335,14 @@ class Controller:
                     vc, over = clamp(v, limit)
                     if over:
                         st.clamped += 1
+                        clamped_run += 1
+                        if clamped_run >= saturation_cycles:
+                            reason = "saturated"
+                            st.faults.append(f"every command clamped for {o.saturation_time:g} s: the loop is not "
+                                             "controlling the beam")
+                            break
+                    else:
+                        clamped_run = 0
                     st.compute.add_ns(mono() - t_upd)
                     link.send(Setpoint(self._next_seq(), tuple(vc)))
                     self.v_held = vc

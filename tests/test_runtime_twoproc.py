@@ -158,6 +158,8 @@ def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
         es = stop_emulator(emu)
     assert proc.returncode in (0, 3), proc.stderr
     s = json.loads(proc.stdout)
+    # A loop this aggressive may saturate long enough for the saturation guard to stop it (exit 3).
+    assert s["reason"] in ("duration", "saturated"), s
     assert s["clamped_samples"] > 0, s
     assert s["max_command_v"] > 20.0
     assert s["max_sent_v"] <= 20.0
@@ -202,3 +204,33 @@ def test_mismatched_amplifier_is_refused(tmp_path):
     assert "does not match" in proc.stderr and "4200 V" in proc.stderr and "20 V" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert es["commands"].get("ARM", 0) == 0 and es["max_abs_voltage_v"] == 0.0
+
+
+def test_a_loop_that_only_saturates_is_stopped():
+    """A law scaled up a million times clamps every command; after 0.1 s of nothing but clamped
+    commands the controller stops on its own (reason "saturated", a fault) and leaves 0 V."""
+    import dataclasses
+
+    from controller import runtime, runtime_design as rd
+    from firmware_protocol.links import open_link
+    from firmware_protocol.messages import CommandCode
+    from plant_emulator import rig as rigmod
+
+    d = rd.build(rigmod.load("steel-cantilever"))
+    wild = dataclasses.replace(d, K=d.K * 1e6)
+    emu, ready = start_emulator("steel-cantilever")
+    try:
+        link = open_link(ready["peer_url"], role="controller")
+        ctl = runtime.Controller(wild, link, options=runtime.Options(duration=10.0))
+        ctl.connect()
+        t0 = time.monotonic()
+        reason = ctl.run(on_start=lambda: ctl.command(CommandCode.IMPULSE, node=4, amplitude=0.1, duration=1e-3))
+        took = time.monotonic() - t0
+        link.close()
+    finally:
+        es = stop_emulator(emu)
+    s = ctl.summary()
+    assert reason == "saturated" and s["fault"], s
+    assert took < 5.0
+    assert s["max_sent_v"] <= d.clamp[0] and es["max_abs_voltage_v"] <= d.clamp[0]
+    assert es["state"] == "IDLE"
