@@ -240,8 +240,11 @@ def plant_matrices(truth, dt: float, sensors) -> tuple[np.ndarray, np.ndarray, n
 
 
 def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
-    """Modes below a fifth of the loop rate (at least five samples a period), at least ``m``."""
-    n = int(np.sum(omega / (2 * np.pi) < rate / 5))
+    """Modes below an eighth of the loop rate (at least eight samples a period), at least ``m``.
+
+    Why eight: at five samples a period (the steel cantilever's third mode at 5 kHz) a setpoint
+    two samples late makes the loop grow; at eight the design tolerates it (docs/RELIABILITY.md)."""
+    n = int(np.sum(omega / (2 * np.pi) < rate / 8))
     return max(n, m, 1)
 
 
@@ -325,8 +328,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
 
     # Interval: among whole-step intervals whose loop on the whole design plant has no growing
-    # mode, the one whose controlled modes decay fastest in the worse of two timings: nominal,
-    # and every setpoint one sample late (a loaded host; switching near modal periods makes some
+    # mode, the one whose controlled modes decay fastest in the worst of three timings: nominal,
+    # and every setpoint one or two samples late (a loaded host; switching near modal periods makes some
     # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
     # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
     zeta = rig.control.damping
@@ -347,7 +350,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         for c in cands:
             c = int(c)
             ra = closed_loop_radius(Ap, Bp, Cp, d, c)
-            worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in (0, 1))
+            worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in (0, 1, 2))
             scan[c] = (ra, worst)
         ok = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
         best = max(ok, key=lambda c: scan[c][1])
@@ -391,11 +394,15 @@ def _stability(Ap, Bp, Cp, Ac, Bc, Cc, d: RuntimeDesign, cycle_s: float) -> dict
     rc = closed_loop_radius(Ac, Bc, Cc, d)
     ra1 = closed_loop_radius(Ap, Bp, Cp, d, late=1)
     rc1 = closed_loop_radius(Ac, Bc, Cc, d, late=1)
+    ra2 = closed_loop_radius(Ap, Bp, Cp, d, late=2)
+    rc2 = closed_loop_radius(Ac, Bc, Cc, d, late=2)
     return {"radius": ra, "controlled_radius": rc, "cycle_s": cycle_s,
             "controlled_decay_rate": -np.log(max(rc, 1e-300)) / cycle_s,
             "stable": bool(ra <= 1 + GROWTH_TOL and rc < 1),
             "late_radius": ra1, "late_controlled_radius": rc1,
-            "robust_to_late_setpoints": bool(ra1 <= 1 + GROWTH_TOL and rc1 < 1)}
+            "robust_to_late_setpoints": bool(ra1 <= 1 + GROWTH_TOL and rc1 < 1),
+            "two_late_radius": ra2, "two_late_controlled_radius": rc2,
+            "robust_to_two_late_setpoints": bool(ra2 <= 1 + GROWTH_TOL and rc2 < 1)}
 
 
 def _mpv(rig: Rig) -> np.ndarray:

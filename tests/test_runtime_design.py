@@ -117,10 +117,11 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     st = d.meta["stability"]["design"]
     assert st["stable"] and st["robust_to_late_setpoints"]
     assert st["controlled_radius"] < 0.99
-    # A weighting this small asks for gains the 5 kHz loop cannot hold: the check refuses it.
+    # Controlling the third mode too (978 Hz, five samples a period at 5 kHz) with a weighting this
+    # small asks for gains the sampled loop cannot hold: the check refuses it.
     p = tmp_path / "wild.toml"
     text = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
-    p.write_text(text.replace("weighting = 50.0", "weighting = 1e-6"))
+    p.write_text(text.replace("weighting = 50.0", "weighting = 1e-3") + "\n[observer]\ncontrol_modes = 3\n")
     assert not rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]
     proc = cli("control", str(p), "--link", "loop://")
     assert proc.returncode == 2 and "refusing to arm" in proc.stderr and "unstable" in proc.stderr

@@ -23,6 +23,9 @@ def describe(meta: dict) -> list[str]:
         f"  closed loop on the design model (observer, law, one-sample delay, time sharing): radius "
         f"{st['radius']:.6f}, controlled modes {st['controlled_radius']:.4f} per {st['cycle_s'] * 1e3:.2f} ms "
         f"cycle -> {'STABLE' if st['stable'] else 'UNSTABLE'}",
+        f"  with setpoints one / two samples late: radius {st['late_radius']:.6f} / {st['two_late_radius']:.6f} -> "
+        f"{'tolerated' if st['robust_to_late_setpoints'] else 'NOT tolerated'} / "
+        f"{'tolerated' if st['robust_to_two_late_setpoints'] else 'NOT tolerated'}",
     ]
     if "truth" in meta["stability"]:
         t = meta["stability"]["truth"]
