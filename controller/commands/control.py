@@ -114,7 +114,7 @@ def run(args) -> int:
     from controller import runtime
     from controller.cli import UsageError
     from controller.runtime_design import DesignFileError
-    from firmware_protocol.links import open_link
+    from controller.commands.linkopen import open_cli_link
     from firmware_protocol.messages import CommandCode
 
     try:
@@ -137,18 +137,7 @@ def run(args) -> int:
     if url == "pty":
         raise UsageError("a pty is served by the amplifier side (piezohil emulate --link pty); give the path "
                          "it prints: --link serial:///dev/pts/N")
-    try:
-        link = open_link(url, role="controller", node=int(d.meta.get("node_id", 1)))
-    except (ValueError, OSError) as exc:
-        raise UsageError(f"cannot open link {args.link!r}: {exc}") from None
-    if args.faults:
-        from firmware_protocol import faults
-
-        try:
-            link = faults.wrap(link, args.faults)
-        except ValueError as exc:
-            link.close()
-            raise UsageError(f"--faults: {exc}") from None
+    link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)), args.faults)
     log = None
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog

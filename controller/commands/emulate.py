@@ -93,21 +93,10 @@ def run(args) -> int:
         emu = Emulator(r, Options(rate=args.rate, schedule=not args.no_schedule, spin=args.spin_us * 1e-6))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    from firmware_protocol.links import open_link
+    from controller.commands.linkopen import open_cli_link
 
     url = args.link or r.link.url
-    try:
-        link = open_link(url, role="amplifier", node=r.link.node_id)
-    except (ValueError, OSError) as exc:
-        raise UsageError(f"cannot open link {url!r}: {exc}") from None
-    if args.faults:
-        from firmware_protocol import faults
-
-        try:
-            link = faults.wrap(link, args.faults)
-        except ValueError as exc:
-            link.close()
-            raise UsageError(f"--faults: {exc}") from None
+    link = open_cli_link(url, "amplifier", r.link.node_id, args.faults)
     log = None
     # The log (and rerun's own threads) start before any real-time request, so they stay at
     # normal priority: the loop preempts them, never the other way round.
