@@ -52,13 +52,20 @@ def main(argv: list[str] | None = None) -> int:
     first = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(first if first in known else None)
     args = parser.parse_args(argv)
-    from plant_emulator.rig import RigError  # local: keep `piezohil --help` light
-    from controller.laws import DesignError
     from controller.errors import DesignFileError
 
     try:
         return int(args.func(args) or 0)
-    except (RigError, UsageError, DesignError, DesignFileError) as exc:
+    except Exception as exc:
+        # Rig and design errors are the user's: one line, exit 2. Their classes are looked up only
+        # if their modules were loaded, so a bench deployment (`control design.npz`) never imports
+        # the FE model just to catch them.
+        user = [UsageError, DesignFileError]
+        for module, name in (("plant_emulator.rig", "RigError"), ("controller.laws", "DesignError")):
+            if module in sys.modules:
+                user.append(getattr(sys.modules[module], name))
+        if not isinstance(exc, tuple(user)):
+            raise
         print(f"piezohil {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -24,7 +24,7 @@ from firmware_protocol.messages import (Command, CommandCode, Handshake, Sample,
 
 from plant_emulator.realtime import sleep_until
 
-from .runtime_design import RuntimeDesign
+from .design_file import RuntimeDesign
 from .timing import Histogram
 
 #: Exit reasons that are faults (non-zero exit code).

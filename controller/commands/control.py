@@ -40,64 +40,18 @@ def register(sub) -> None:
 
 
 def load_design(ref: str, rate: float | None):
-    """A RuntimeDesign from a design file or a rig."""
+    """A RuntimeDesign from a design file (numpy only: no FE code on the bench) or from a rig."""
     from pathlib import Path
-
-    from controller import runtime_design as rd
 
     p = Path(ref)
     if p.suffix == ".npz" or (p.is_file() and p.read_bytes()[:2] == b"PK"):
-        try:
-            d = rd.RuntimeDesign.load(p)
-        except rd.DesignFileError:
-            raise
-        except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as exc:
-            # RuntimeDesign.load lets these out for some malformed files (found by
-            # tests/test_fuzz_design.py): still a bad file, not a crash.
-            raise rd.DesignFileError(f"{p}: not a usable design file ({type(exc).__name__}: {exc})") from None
-        check_meta(d, p)
-        return d
+        from controller.design_file import RuntimeDesign
+
+        return RuntimeDesign.load(p)  # checks every field the runtime reads: DesignFileError
+    from controller import runtime_design as rd
     from plant_emulator import rig as rigmod
 
     return rd.build(rigmod.load(ref), rate)
-
-
-def check_meta(d, path) -> None:
-    """The metadata this command and the loop read beyond what ``RuntimeDesign.load`` checks;
-    DesignFileError naming the field (a hand-edited or foreign file must not crash after arming)."""
-    from numbers import Real
-
-    from controller.runtime_design import DesignFileError
-
-    m = d.meta
-
-    def bad(problem: str):
-        return DesignFileError(f"{path}: {problem}")
-
-    rate = m.get("rate_hz")
-    if not (isinstance(rate, Real) and not isinstance(rate, bool) and rate > 0):
-        raise bad("metadata rate_hz must be a positive number")
-    kinds, fs = m.get("sensor_kinds"), m.get("sensor_full_scale")
-    if not (isinstance(kinds, list) and all(k in ("strain", "displacement") for k in kinds)):
-        raise bad("metadata sensor_kinds must list 'strain'/'displacement'")
-    if not (isinstance(fs, list) and len(fs) == len(kinds)
-            and all(isinstance(x, Real) and not isinstance(x, bool) and x > 0 for x in fs)):
-        raise bad("metadata sensor_full_scale must be positive numbers, one per sensor")
-    for key in ("node_id", "loss_periods"):
-        v = m.get(key, 1)
-        if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if key == "node_id" else 1)):
-            raise bad(f"metadata {key} must be a whole number")
-    st = m.get("stability", {})
-    if not (isinstance(st, dict) and all(isinstance(v, dict) and isinstance(v.get("radius", 0.0), Real)
-                                         and isinstance(v.get("controlled_radius", 0.0), Real)
-                                         for v in st.values())):
-        raise bad("metadata stability must be a table of tables with numeric radii")
-    for key in ("sensor_places", "actuator_elements"):
-        if key in m and not isinstance(m[key], list):
-            raise bad(f"metadata {key} must be a list")
-    ex = m.get("excitation", {})
-    if not (isinstance(ex, dict) and all(isinstance(v, Real) for v in ex.values())):
-        raise bad("metadata excitation must be a table of numbers")
 
 
 def stability_problem(d) -> str | None:
@@ -113,7 +67,7 @@ def stability_problem(d) -> str | None:
 def run(args) -> int:
     from controller import runtime
     from controller.cli import UsageError
-    from controller.runtime_design import DesignFileError
+    from controller.errors import DesignFileError
     from controller.commands.linkopen import open_cli_link
     from firmware_protocol.messages import CommandCode
 
