@@ -153,3 +153,18 @@ def test_design_cli(tmp_path, cli):
     proc = cli("design", "steel-cantilever", "-o", str(p), check=True)
     assert "STABLE" in proc.stdout and p.exists()
     assert rd.RuntimeDesign.load(p).meta["observer_modes"] == 6
+
+
+def test_a_bench_deployment_needs_no_fe_code(tmp_path, design):
+    """Loading a design file and the runtime loop import neither the FE model nor scipy."""
+    import subprocess
+    import sys
+
+    p = design.save(tmp_path / "d.npz")
+    code = ("import sys\nfrom controller.commands.control import load_design\n"
+            f"load_design({str(p)!r}, None)\nimport controller.runtime, controller.rerun_log\n"
+            "fe = [m for m in sys.modules if m.startswith('plant_emulator.') and m != 'plant_emulator.realtime']\n"
+            "print(fe, 'scipy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[] False"
