@@ -35,6 +35,7 @@ class Placement:
     tried: dict[tuple[int, ...], float] = field(default_factory=dict)
     passes: int = 0
     dt: float = 0.0
+    starts: int = 1
 
 
 class Evaluator:
@@ -89,13 +90,38 @@ class Evaluator:
         return [self.cache[c] for c in configs]
 
 
+def default_starts(n_el: int, m: int) -> list[tuple[int, ...]]:
+    """Starting placements of the search: the first ``m`` elements, the last ``m``, and ``m``
+    spread evenly along the beam (one-at-a-time search stops at local optima; on a 30-element
+    cantilever a single start from elements 1, 2 stops at twice the best cost)."""
+    spread = tuple(sorted({int(round(x)) for x in np.linspace(1, n_el, m + 2)[1:-1]}))
+    starts = [tuple(range(1, m + 1)), tuple(range(n_el - m + 1, n_el + 1))]
+    if len(spread) == m:
+        starts.append(spread)
+    return list(dict.fromkeys(starts))
+
+
 def univariate(rig: Rig, n_actuators: int, start: tuple[int, ...] | None = None,
                max_passes: int = 20, evaluator: Evaluator | None = None) -> Placement:
     """Move one actuator at a time to its best free element while the others stay, until a full
-    pass changes nothing (eq. 25)."""
+    pass changes nothing (eq. 25); from ``start``, or from each of :func:`default_starts` keeping
+    the best (costs are cached, so the starts share their evaluations)."""
     ev = evaluator or Evaluator(rig, n_actuators)
+    starts = [tuple(start)] if start else default_starts(ev.n_el, n_actuators)
+    best = None
+    for st in starts:
+        res = _univariate_from(ev, n_actuators, st, max_passes)
+        if best is None or res.J < best.J:
+            best = res
+    best.evaluations = ev.evaluations
+    best.tried = dict(ev.cache)
+    best.starts = len(starts)
+    return best
+
+
+def _univariate_from(ev: Evaluator, n_actuators: int, start: tuple[int, ...], max_passes: int) -> Placement:
     n_el = ev.n_el
-    cur = tuple(sorted(start)) if start else tuple(range(1, n_actuators + 1))
+    cur = tuple(sorted(start))
     if len(cur) != n_actuators or len(set(cur)) != n_actuators or not all(1 <= e <= n_el for e in cur):
         raise laws.DesignError(f"start placement {cur} is not {n_actuators} distinct elements in 1..{n_el}")
     J = ev.costs([cur])[0]
@@ -107,12 +133,12 @@ def univariate(rig: Rig, n_actuators: int, start: tuple[int, ...] | None = None,
             # Identical actuators: a placement is a set of elements, kept sorted.
             cands = [tuple(sorted(others | {e})) for e in range(1, n_el + 1) if e not in others]
             costs = ev.costs(cands)
-            best = int(np.argmin(costs))
-            if costs[best] < J * (1 - 1e-12):
-                cur, J, changed = cands[best], costs[best], True
+            b = int(np.argmin(costs))
+            if costs[b] < J * (1 - 1e-12):
+                cur, J, changed = cands[b], costs[b], True
         if not changed:
             break
-    return Placement(cur, J, ev.evaluations, dict(ev.cache), passes, ev.dt)
+    return Placement(cur, J, ev.evaluations, {}, passes, ev.dt)
 
 
 def exhaustive(rig: Rig, n_actuators: int, evaluator: Evaluator | None = None) -> Placement:

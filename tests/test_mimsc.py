@@ -213,7 +213,9 @@ def test_univariate_from_a_bad_start_on_a_finer_beam():
     ev = placement.Evaluator(r, 2)
     uni = placement.univariate(r, 2, start=(7, 8), evaluator=ev)
     ex = placement.exhaustive(r, 2, evaluator=ev)
-    assert uni.J <= ex.J * (1 + 1e-9) or uni.elements == ex.elements
+    assert uni.J >= ex.J * (1 - 1e-12)  # a single start may stop at a local optimum, never below
+    multi = placement.univariate(r, 2, evaluator=ev)  # the default starts
+    assert multi.starts == 3 and multi.elements == ex.elements and multi.J == ex.J
 
 
 def test_simulate_cli_json(cli, tmp_path):

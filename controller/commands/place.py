@@ -8,7 +8,8 @@ def register(sub) -> None:
     p = sub.add_parser("place", help="optimal actuator placement (univariate search, eq. 25)")
     p.add_argument("rig", help="rig file or built-in name; its first actuator is the prototype")
     p.add_argument("--actuators", "-n", type=int, required=True, help="number of actuators to place")
-    p.add_argument("--start", type=int, nargs="+", metavar="E", help="starting elements (default 1..N)")
+    p.add_argument("--start", type=int, nargs="+", metavar="E",
+                   help="one starting placement (default: the first N, the last N and N spread elements)")
     p.add_argument("--exhaustive", action="store_true", help="also try every placement and compare")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
@@ -25,7 +26,7 @@ def run(args) -> int:
     ev = placement.Evaluator(r, args.actuators)
     res = placement.univariate(r, args.actuators, tuple(args.start) if args.start else None, evaluator=ev)
     out = {"rig": r.name, "elements": list(res.elements), "J": res.J, "evaluations": res.evaluations,
-           "passes": res.passes, "dt_s": res.dt, "weighting": r.control.weighting}
+           "passes": res.passes, "starts": res.starts, "dt_s": res.dt, "weighting": r.control.weighting}
     if args.exhaustive:
         ex = placement.exhaustive(r, args.actuators, evaluator=ev)
         out["exhaustive"] = {"elements": list(ex.elements), "J": ex.J, "evaluations": ex.evaluations}
@@ -35,7 +36,7 @@ def run(args) -> int:
     print(f"{r.name}: {args.actuators} actuator(s) of {r.beam.actuators[0].material.name} "
           f"{r.beam.actuators[0].thickness * 1e3:g} mm, R = {r.control.weighting:g}")
     print(f"  univariate search: elements {', '.join(map(str, res.elements))}, J = {res.J:.6e} "
-          f"({res.evaluations} evaluations, {res.passes} pass(es))")
+          f"({res.evaluations} evaluations, best of {res.starts} start(s), {res.passes} pass(es))")
     if args.exhaustive:
         e = out["exhaustive"]
         same = "same" if e["elements"] == out["elements"] else "DIFFERENT"
