@@ -12,7 +12,16 @@ Choices the paper leaves open, fixed here and used throughout a study:
   time-shared loop decays fastest (:func:`controller.stability.choose_interval`). Fixed rules
   (one step, or one period of the fastest mode) leave a third of the paper's cases unstable through
   switching effects; the study shows the scan.
+
+Two *readings* of the paper's open settings (``setup(..., reading=...)``):
+- ``"piezohil"`` (the default): the choices above, horizon ``[control] horizon`` and the auto
+  interval; our improvement on the paper (the auto interval keeps every two-actuator case of the
+  studies stable, where switching every step leaves them growing).
+- ``"paper"``: what the paper's printed numbers imply it used: horizon ``t* = 0.1 s``, the
+  eq. (29) step, and the time-shared window switched at every step. Under it 11 of the 14
+  single-actuator U_d of Tables 2, 4 and 6 fall within 5 % of the printed values (docs/STUDY.md).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -54,12 +63,25 @@ def modelled_modes(rig: Rig, plant: modal.ModalModel) -> int:
     return plant.n_modes if rig.control.modes in (0, None) else min(rig.control.modes, plant.n_modes)
 
 
-def setup(rig: Rig, skip_singular: bool = False) -> Setup:
-    """Design the rig's law on its FE model and choose the step, horizon and load."""
+READINGS = ("piezohil", "paper")
+
+#: The paper reading's horizon t* [s].
+PAPER_HORIZON = 0.1
+
+
+def setup(rig: Rig, skip_singular: bool = False, reading: str = "piezohil") -> Setup:
+    """Design the rig's law on its FE model and choose the step, horizon and load under
+    ``reading`` ("piezohil" or "paper", see the module docstring)."""
+    if reading not in READINGS:
+        raise ValueError(f"unknown reading {reading!r} (known: {', '.join(READINGS)})")
     model = beammod.build(rig.beam)
     plant = modal.analyse(model, rig.control.plant_modes or None)
     n_c = modelled_modes(rig, plant)
     omega_max = plant.omega[n_c - 1]
+    if reading == "paper":
+        step = control_step(omega_max)
+        rig = replace(rig, control=replace(rig.control, step=step, horizon=PAPER_HORIZON,
+                                           time_sharing_interval=step))
     c = rig.control
     dt = c.step or control_step(omega_max)
     law = None

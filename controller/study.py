@@ -1,9 +1,10 @@
 """The numerical studies of Baz & Poh, reproduced: each study is a table of indices (our numbers
 beside the paper's where it prints them) and the time histories as PNGs.
 
-Fixed across every impulse study (see :mod:`controller.offline`): control step of eq. (29) per
-configuration, horizon 0.2 s, time-sharing interval of one period of the highest modelled mode,
-R = 50 unless the study varies it, no structural damping. Indices are reported in the paper's
+Every paper study runs in both readings of :mod:`controller.offline` ("paper": t* = 0.1 s, the
+window switched every step; "piezohil": t* = 0.2 s, the auto interval), each row labelled, with
+the paper's printed values beside both. Fixed throughout: control step of eq. (29) per
+configuration, R = 50 unless the study varies it, no structural damping. Indices are reported in the paper's
 scaling (``U_d x 1e9``, ``U_c x 1e9``, ``U_E x 1e6``).
 """
 from __future__ import annotations
@@ -33,6 +34,21 @@ PAPER_T4 = {"U_d": [1.195, 1.516, 1.326], "U_c": [10.337, 356.75, 2658.8], "U_E"
 PAPER_T6 = {"U_d": [0.204, 0.778, 1.017, 1.195, 158.26, 199.20], "U_c": [2450, 25.2, 14.1, 10.3, 6.18, 4.027],
             "U_E": [9.017, 0.497, 0.386, 0.308, 0.227, 0.173]}
 PAPER_PEAKS = {1: (1.26e-5, 236.0), 35: (1.47e-5, 11.3)}  # R: (max amplitude m, max voltage V)
+# Table 6's U_d at R = 100 and 200 (158.26, 199.20) read as a misplaced decimal point: every other
+# entry of the row is of order 1, the row rises smoothly from R = 20 to 50, and the paper reading
+# gives 1.553 and 1.937 (docs/STUDY.md).
+PAPER_T6_UD_READ = [0.204, 0.778, 1.017, 1.195, 1.5826, 1.9920]
+
+READINGS = ("paper", "piezohil")
+READING_LABEL = {"paper": "paper reading", "piezohil": "piezohil"}
+
+
+def _elements(els) -> str:
+    """``element 1`` / ``elements 1 and 3``: one spelling for titles and tables."""
+    els = list(els)
+    if len(els) == 1:
+        return f"element {els[0]}"
+    return "elements " + ", ".join(map(str, els[:-1])) + f" and {els[-1]}"
 
 
 @dataclass
@@ -86,16 +102,16 @@ class Study:
             self.progress.set_postfix_str(label[:40])
             self.progress.update(1)
 
-    def case(self, rig, label: str, figure: str | None = None, title: str = "") -> dict:
-        """Indices of one rig, controlled and uncontrolled."""
+    def case(self, rig, label: str, figure: str | None = None, title: str = "", reading: str = "piezohil") -> dict:
+        """Indices of one rig, controlled and uncontrolled, under ``reading``."""
         try:
-            s = offline.setup(rig)
+            s = offline.setup(rig, reading=reading)
         except DesignError as exc:
             self._tick(label)
-            return {"case": label, "error": str(exc)}
+            return {"case": label, "reading": reading, "error": str(exc)}
         u, c = offline.run_pair(s)
         sc, su = indices.summary(c), indices.summary(u)
-        row = {"case": label}
+        row = {"case": label, "reading": reading}
         for k in ("U_d", "U_c", "U_E"):
             row[k] = sc[k] * SCALE[k]
         row["U_d uncontrolled"] = su["U_d"] * SCALE["U_d"]
@@ -104,17 +120,37 @@ class Study:
         row["clamp V"] = s.voltage_limits.tolist()
         row["clamped"] = sc["clamped_samples"]
         row["f1 (Hz)"] = float(s.plant.frequencies_hz[0])
+        row["interval (steps)"] = round(s.interval / s.dt) if s.law is not None else 0
         if s.law is not None:
             try:
                 row["cycle radius"] = stability.check(s.plant, s.law, s.dt, s.rig.control.damping).radius
             except ValueError:
                 row["cycle radius"] = float("nan")
         if figure and self.figures:
+            if reading != "paper":
+                figure = figure.replace(".png", f"_{reading}.png")
             path = self.out / figure
-            self._draw("time_histories", u, c, path, title or label, s.voltage_limits)
+            self._draw("time_histories", u, c, path, f"{title or label} ({READING_LABEL[reading]})", s.voltage_limits)
             row["_figure"] = str(path)
         self._tick(label)
         return row
+
+    def both(self, rig, label: str, figure: str | None = None, title: str = "", printed: dict | None = None,
+             **extra) -> list[dict]:
+        """Rows of one case under both readings, each with the paper's printed values beside it."""
+        rows = []
+        for reading in READINGS:
+            row = self.case(rig, label, figure, title, reading)
+            row.update(extra)
+            row["reading"] = READING_LABEL[reading]
+            if printed:
+                for k, v in printed.items():
+                    row[f"printed {k}"] = v
+                ref = printed.get("U_d read as", printed.get("U_d"))
+                if ref is not None and "U_d" in row:
+                    row["U_d / printed"] = f"{100 * (row['U_d'] / ref - 1):+.1f} %"
+            rows.append(row)
+        return rows
 
     def _draw(self, name: str, *args) -> None:
         from . import plotting
@@ -135,97 +171,92 @@ class Study:
         return table
 
     # ------------------------------------------------------------------ studies
+    @staticmethod
+    def _columns(first: str, printed: bool, extra: tuple[str, ...] = ()) -> list[str]:
+        cols = [first, "reading", "U_d"]
+        if printed:
+            cols += ["printed U_d", *extra, "U_d / printed", "U_c", "printed U_c", "U_E", "printed U_E"]
+        else:
+            cols += ["U_c", "U_E"]
+        return cols + ["U_d uncontrolled", "peak |y| (m)", "peak V", "clamped", "interval (steps)", "cycle radius",
+                       "f1 (Hz)"]
+
     def thickness(self, two: bool) -> Table:
         base = self.base["steel-cantilever"]
         els = [1, 3] if two else [1]
-        cols = ["thickness (mm)", "U_d", "U_c", "U_E", "U_d uncontrolled", "peak |y| (m)", "peak V", "clamp V", "clamped",
-                "cycle radius", "f1 (Hz)"]
-        if not two:
-            cols[4:4] = ["paper U_d", "paper U_c", "paper U_E"]
         t = Table("thickness_two" if two else "thickness_one",
                   ("Table 3 - two PZT actuators on elements 1 and 3" if two else
                    "Table 2 - one PZT actuator on element 1") + ": effect of actuator thickness (steel cantilever, R = 50)",
-                  cols)
+                  self._columns("thickness (mm)", not two))
         for i, tmm in enumerate(THICKNESSES_MM):
             r = offline.with_actuators(base, els, thickness=tmm * 1e-3, material=PZT)
             tag = "two" if two else "one"
-            row = self.case(r, f"{tmm} mm", f"thickness_{tag}_{tmm}mm.png",
-                            f"steel cantilever, PZT {tmm} mm on element(s) {els}, R = 50")
-            row["thickness (mm)"] = tmm
-            if not two:
-                for k in ("U_d", "U_c", "U_E"):
-                    row[f"paper {k}"] = PAPER_T2[k][i]
-            t.rows.append(row)
+            printed = None if two else {k: PAPER_T2[k][i] for k in PAPER_T2}
+            t.rows += self.both(r, f"{tmm} mm", f"thickness_{tag}_{tmm}mm.png",
+                                f"steel cantilever, PZT {tmm} mm on {_elements(els)}, R = 50", printed,
+                                **{"thickness (mm)": tmm})
         return self.add(t)
 
     def location(self, two: bool) -> Table:
         base = self.base["steel-cantilever"]
         cases = [[1, 2], [1, 3], [2, 3]] if two else [[1], [2], [3]]
-        cols = ["elements", "U_d", "U_c", "U_E", "U_d uncontrolled", "peak |y| (m)", "peak V", "clamped", "cycle radius",
-                "f1 (Hz)"]
-        if not two:
-            cols[4:4] = ["paper U_d", "paper U_c", "paper U_E"]
         t = Table("location_two" if two else "location_one",
                   ("Table 5 - two" if two else "Table 4 - one") +
-                  " PZT actuator(s) of 4.2 mm: effect of location (steel cantilever, R = 50)", cols)
+                  " PZT actuator(s) of 4.2 mm: effect of location (steel cantilever, R = 50)",
+                  self._columns("elements", not two))
         for i, els in enumerate(cases):
             r = offline.with_actuators(base, els, thickness=4.2e-3, material=PZT)
-            row = self.case(r, str(els), f"location_{'_'.join(map(str, els))}.png",
-                            f"steel cantilever, PZT 4.2 mm on element(s) {els}, R = 50")
-            row["elements"] = els
-            if not two:
-                for k in ("U_d", "U_c", "U_E"):
-                    row[f"paper {k}"] = PAPER_T4[k][i]
-            t.rows.append(row)
+            printed = None if two else {k: PAPER_T4[k][i] for k in PAPER_T4}
+            t.rows += self.both(r, _elements(els), f"location_{'_'.join(map(str, els))}.png",
+                                f"steel cantilever, PZT 4.2 mm on {_elements(els)}, R = 50", printed,
+                                elements=_elements(els))
         return self.add(t)
 
     def weighting(self, two: bool) -> Table:
         base = self.base["steel-cantilever"]
         els = [1, 3] if two else [1]
-        cols = ["R", "U_d", "U_c", "U_E", "peak |y| (m)", "peak V", "clamped", "cycle radius"]
+        cols = self._columns("R", not two, ("printed U_d read as",))
         if not two:
-            cols[4:4] = ["paper U_d", "paper U_c", "paper U_E", "paper peak |y| (m)", "paper peak V"]
+            cols[cols.index("peak |y| (m)") + 1:cols.index("peak |y| (m)") + 1] = ["printed peak |y| (m)"]
+            cols[cols.index("peak V") + 1:cols.index("peak V") + 1] = ["printed peak V"]
         t = Table("weighting_two" if two else "weighting_one",
                   ("Table 7 - two PZT actuators on elements 1 and 3" if two else
-                   "Table 6 - one PZT actuator on element 1") + ": effect of the weighting factor R (4.2 mm)", cols)
+                   "Table 6 - one PZT actuator on element 1") + ": effect of the weighting factor R (4.2 mm)", cols,
+                  note="" if two else "Printed U_d at R = 100 and 200 (158.26, 199.20) is read as 1.5826 and 1.9920: "
+                  "a misplaced decimal point (docs/STUDY.md); `U_d / printed` uses that reading.")
         for i, R in enumerate(WEIGHTINGS):
             r = offline.with_control(offline.with_actuators(base, els, thickness=4.2e-3, material=PZT), weighting=float(R))
-            row = self.case(r, f"R = {R}", f"weighting_{'two' if two else 'one'}_R{R}.png",
-                            f"steel cantilever, PZT 4.2 mm on element(s) {els}, R = {R}")
-            row["R"] = R
+            printed = None
             if not two:
-                for k in ("U_d", "U_c", "U_E"):
-                    row[f"paper {k}"] = PAPER_T6[k][i]
+                printed = {k: PAPER_T6[k][i] for k in PAPER_T6}
+                printed["U_d read as"] = PAPER_T6_UD_READ[i]
                 if R in PAPER_PEAKS:
-                    row["paper peak |y| (m)"], row["paper peak V"] = PAPER_PEAKS[R]
-            t.rows.append(row)
+                    printed["peak |y| (m)"], printed["peak V"] = PAPER_PEAKS[R]
+            t.rows += self.both(r, f"R = {R}", f"weighting_{'two' if two else 'one'}_R{R}.png",
+                                f"steel cantilever, PZT 4.2 mm on {_elements(els)}, R = {R}", printed, R=R)
         return self.add(t)
 
     def materials(self) -> Table:
-        cols = ["beam", "actuator", "U_d", "U_c", "U_E", "U_d uncontrolled", "peak |y| (m)", "peak V", "clamp V",
-                "clamped", "cycle radius", "f1 (Hz)"]
+        cols = ["beam", "actuator", *self._columns("x", False)[1:]]
+        cols.insert(cols.index("clamped"), "clamp V")
         t = Table("materials", "Beam and actuator material (one 4.2 mm actuator on element 1, R = 50)", cols)
         for beam_name, host in (("steel", STEEL), ("aluminium", ALUMINIUM)):
             for act in (PZT, G1278, KYNAR):
                 base = self.base[f"{beam_name}-cantilever"]
                 r = offline.with_actuators(base, [1], thickness=4.2e-3, material=act)
-                row = self.case(r, f"{beam_name}/{act.name}", f"material_{beam_name}_{act.name}.png",
-                                f"{beam_name} cantilever, {act.name} 4.2 mm on element 1, R = 50")
-                row["beam"], row["actuator"] = beam_name, act.name
-                t.rows.append(row)
+                t.rows += self.both(r, f"{beam_name}/{act.name}", f"material_{beam_name}_{act.name}.png",
+                                    f"{beam_name} cantilever, {act.name} 4.2 mm on element 1, R = 50",
+                                    beam=beam_name, actuator=act.name)
         return self.add(t)
 
     def overhung(self) -> Table:
         base = self.base["overhung-steel"]
-        cols = ["elements", "U_d", "U_c", "U_E", "U_d uncontrolled", "peak |y| (m)", "peak V", "clamped", "cycle radius",
-                "f1 (Hz)"]
-        t = Table("overhung", "Table 8 - overhung steel beam, two 4.2 mm PZT actuators: placement (R = 50)", cols)
+        t = Table("overhung", "Table 8 - overhung steel beam, two 4.2 mm PZT actuators: placement (R = 50)",
+                  self._columns("elements", False))
         for els in ([1, 2], [1, 3], [2, 3]):
             r = offline.with_actuators(base, els, thickness=4.2e-3, material=PZT)
-            row = self.case(r, str(els), f"overhung_{'_'.join(map(str, els))}.png",
-                            f"overhung steel beam, PZT 4.2 mm on elements {els}, R = 50")
-            row["elements"] = els
-            t.rows.append(row)
+            t.rows += self.both(r, _elements(els), f"overhung_{'_'.join(map(str, els))}.png",
+                                f"overhung steel beam, PZT 4.2 mm on {_elements(els)}, R = 50", elements=_elements(els))
         return self.add(t)
 
     def interval(self) -> Table:
@@ -326,53 +357,81 @@ class Study:
         return self.add(t)
 
     def sinusoid(self, horizon: float = 0.5) -> Table:
-        """Fig. 19: controlled over uncontrolled amplitude per DOF, dB, 15 Hz to 1 kHz.
+        """Fig. 19: controlled over uncontrolled amplitude per DOF, dB, 15 Hz to 1 kHz, in both
+        readings (the paper gives no horizon for the sine: both use ``horizon``; the paper reading
+        switches the window every step).
 
         The amplitude is the peak over the second half of the run (0.25 s to 0.5 s), after the
         controlled start-up transient has decayed; the undamped uncontrolled beam keeps its free
         vibration for ever, which is part of what control removes."""
         base = self.base["steel-cantilever"]
-        s = offline.setup(base)
+        setups = {rd: offline.setup(base, reading=rd) for rd in READINGS}
+        s = setups["paper"]
         freqs = np.unique(np.round(np.geomspace(15, 1000, 25), 1))
         extra = np.array([100, 900, 3100]) / (2 * np.pi)  # Fig. 18's rad/s cases
         all_f = np.concatenate([freqs, extra])
         mems = []
         for f in all_f:
             ld = Load("sine", 4, 0.1, frequency=float(f))
-            mems += [Member(s.plant, None, ld, 0.0, s.voltage_limits), Member(s.plant, s.law, ld, 0.0, s.voltage_limits)]
-        res = simulate(mems, s.dt, horizon)
+            mems.append(Member(s.plant, None, ld, 0.0, s.voltage_limits))
+            mems += [Member(setups[rd].plant, setups[rd].law, ld, 0.0, s.voltage_limits) for rd in READINGS]
+        res = simulate(mems, s.dt, horizon)  # both readings share the eq. (29) step
         self._tick("sinusoid")
         free = s.plant.beam.free
         labels = [f"{'y' if d % 2 == 0 else 'theta'}{d // 2 + 1}" for d in free]
-        db = np.empty((len(all_f), len(free)))
-        for i in range(len(all_f)):
-            u, c = res[2 * i], res[2 * i + 1]
-            late = u.t >= horizon / 2
-            db[i] = 20 * np.log10(np.max(np.abs(c.delta[late]), axis=0) / np.max(np.abs(u.delta[late]), axis=0))
-        cols = ["f (Hz)"] + [f"{lab} (dB)" for lab in labels] + ["peak V"]
+        nr = 1 + len(READINGS)
+        cols = ["f (Hz)", "reading"] + [f"{lab} (dB)" for lab in labels] + ["peak V"]
         t = Table("sinusoid", f"Fig. 19 - sinusoidal 0.1 N at node 4: controlled / uncontrolled peak amplitude "
                   f"over {horizon / 2:g} s to {horizon:g} s, dB (negative = attenuation)", cols)
-        for i, f in enumerate(all_f):
-            row = {"f (Hz)": float(f)}
-            for k, lab in enumerate(labels):
-                row[f"{lab} (dB)"] = float(db[i, k])
-            row["peak V"] = float(np.max(np.abs(res[2 * i + 1].v)))
-            t.rows.append(row)
-        if self.figures:
-            n = len(freqs)
-            ylab = [k for k, lab in enumerate(labels) if lab.startswith("y")]
-            tlab = [k for k, lab in enumerate(labels) if lab.startswith("theta")]
-            for row, idx, name, title in ((0, ylab, "sinusoid_linear.png", "Fig. 19-a: linear DOFs"),
-                                          (1, tlab, "sinusoid_angular.png", "Fig. 19-b: angular DOFs")):
-                self._draw("attenuation", freqs, db[:n, idx], [labels[k] for k in idx], self.out / name, title)
-                t.rows[row]["_figure"] = str(self.out / name)
-            for j, w in enumerate((100, 900, 3100)):
-                i = n + j
-                path = self.out / f"sinusoid_{w}rad.png"
-                self._draw("time_histories", res[2 * i], res[2 * i + 1], path,
-                           f"steel cantilever, 0.1 N sine at {w} rad/s")
-                t.rows[i]["_figure"] = str(path)
+        n = len(freqs)
+        ylab = [k for k, lab in enumerate(labels) if lab.startswith("y")]
+        tlab = [k for k, lab in enumerate(labels) if lab.startswith("theta")]
+        for j, rd in enumerate(READINGS):
+            db = np.empty((len(all_f), len(free)))
+            first = len(t.rows)
+            for i in range(len(all_f)):
+                u, c = res[nr * i], res[nr * i + 1 + j]
+                late = u.t >= horizon / 2
+                db[i] = 20 * np.log10(np.max(np.abs(c.delta[late]), axis=0) / np.max(np.abs(u.delta[late]), axis=0))
+                row = {"f (Hz)": float(all_f[i]), "reading": READING_LABEL[rd]}
+                for k, lab in enumerate(labels):
+                    row[f"{lab} (dB)"] = float(db[i, k])
+                row["peak V"] = float(np.max(np.abs(c.v)))
+                t.rows.append(row)
+            if not self.figures:
+                continue
+            tag = "" if rd == "paper" else f"_{rd}"
+            for r0, idx, name, title in ((0, ylab, f"sinusoid_linear{tag}.png", "Fig. 19-a: linear DOFs"),
+                                         (1, tlab, f"sinusoid_angular{tag}.png", "Fig. 19-b: angular DOFs")):
+                self._draw("attenuation", freqs, db[:n, idx], [labels[k] for k in idx], self.out / name,
+                           f"{title} ({READING_LABEL[rd]})")
+                t.rows[first + r0]["_figure"] = str(self.out / name)
+            for q, w in enumerate((100, 900, 3100)):
+                i = n + q
+                path = self.out / f"sinusoid_{w}rad{tag}.png"
+                self._draw("time_histories", res[nr * i], res[nr * i + 1 + j], path,
+                           f"steel cantilever, 0.1 N sine at {w / (2 * np.pi):.1f} Hz (Fig. 18's {w} rad/s), "
+                           f"{READING_LABEL[rd]}")
+                t.rows[first + i]["_figure"] = str(path)
         return self.add(t)
+
+    def summary(self) -> Table:
+        """How many single-actuator U_d of Tables 2, 4 and 6 each reading puts within 5 % of print."""
+        cols = ["reading", "within 5 %", "within 10 %", "cases", "off by more than 5 %"]
+        t = Table("summary", "Reproduction summary: single-actuator U_d of Tables 2, 4 and 6 against the printed "
+                  "values (Table 6 at R = 100 and 200 read as 1.5826 and 1.9920)", cols)
+        rows = [r for tb in self.tables if tb.key in ("thickness_one", "location_one", "weighting_one")
+                for r in tb.rows if "U_d" in r and "printed U_d" in r]
+        for rd in READINGS:
+            mine = [r for r in rows if r["reading"] == READING_LABEL[rd]]
+            err = [(r, r["U_d"] / r.get("printed U_d read as", r["printed U_d"]) - 1) for r in mine]
+            bad = [f"{r['case']} ({100 * e:+.1f} %)" for r, e in err if abs(e) > 0.05]
+            t.rows.append({"reading": READING_LABEL[rd], "within 5 %": sum(abs(e) <= 0.05 for _, e in err),
+                           "within 10 %": sum(abs(e) <= 0.10 for _, e in err), "cases": len(err),
+                           "off by more than 5 %": "; ".join(bad) or "-"})
+        self.tables.remove(t) if t in self.tables else None
+        self.tables.insert(0, t)
+        return t
 
     def run_all(self) -> list[Table]:
         self.thickness(False)
@@ -389,9 +448,11 @@ class Study:
         self.horizon()
         self.law_comparison()
         self.placement()
+        self.summary()
         return self.tables
 
-    N_CASES = 5 + 5 + 3 + 3 + 6 + 6 + 6 + 1 + 3 + 9 + 5 + 5 + 9 + 3
+    # Paper studies twice (both readings), then ours once.
+    N_CASES = 2 * (5 + 5 + 3 + 3 + 6 + 6 + 6 + 3) + 1 + 9 + 5 + 5 + 9 + 3
 
     def write(self) -> None:
         if self.out is None:
@@ -399,9 +460,13 @@ class Study:
         self.out.mkdir(parents=True, exist_ok=True)
         md = ["# Baz & Poh numerical studies, reproduced by piezohil", "",
               "Generated by `piezohil study paper`. Indices in the paper's scaling: U_d x 1e9, U_c x 1e9, "
-              "U_E x 1e6. Control step eq. (29), horizon 0.2 s, time-sharing interval one period of the highest "
-              "mode, no structural damping, lumped mass, 3 elements. `cycle radius` is the spectral radius of the "
-              "closed loop over one full time-sharing cycle (clamp inactive): above 1 the design is unstable.", ""]
+              "U_E x 1e6. Lumped mass, 3 elements, no structural damping, control step eq. (29) in both readings. "
+              "Each paper study runs twice: **paper reading** (t* = 0.1 s, the time-shared window switched at every "
+              "step: the settings the printed numbers imply) and **piezohil** (t* = 0.2 s, the auto interval: the "
+              "fastest-decaying whole-step interval of the sampled time-shared loop). `printed` columns are the "
+              "paper's values where our copy prints them. Our own analyses (interval, interval rules, horizon, "
+              "laws, placement) use the piezohil reading. `cycle radius` is the spectral radius of the closed loop "
+              "over one full time-sharing cycle (clamp inactive): above 1 the design is unstable.", ""]
         md += [t.markdown() for t in self.tables]
         (self.out / "study.md").write_text("\n".join(md))
         (self.out / "study.json").write_text(json.dumps(

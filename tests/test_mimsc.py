@@ -278,9 +278,11 @@ def test_study_tables_follow_the_papers_location_trend(tmp_path):
 
     st = study.Study(None, figures=False)
     t = st.location(False)
-    Uc = [r["U_c"] for r in t.rows]
-    UE = [r["U_E"] for r in t.rows]
-    assert Uc[0] < Uc[1] < Uc[2] and UE[0] < UE[1] < UE[2]
-    assert t.rows[0]["U_d"] == min(r["U_d"] for r in t.rows)
+    for reading in ("paper reading", "piezohil"):
+        rows = [r for r in t.rows if r["reading"] == reading]
+        Uc = [r["U_c"] for r in rows]
+        UE = [r["U_E"] for r in rows]
+        assert Uc[0] < Uc[1] < Uc[2] and UE[0] < UE[1] < UE[2]
+        assert rows[0]["U_d"] == min(r["U_d"] for r in rows)
     md = t.markdown()
-    assert "paper U_c" in md and "| 10.34 |" in md
+    assert "printed U_c" in md and "| 10.34 |" in md
