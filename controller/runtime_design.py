@@ -117,8 +117,10 @@ def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
 
 
 def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
-          interval_steps: int | None = None) -> RuntimeDesign:
-    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``)."""
+          interval_steps: int | None = None, skip_singular: bool = False) -> RuntimeDesign:
+    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``); with
+    ``skip_singular`` a singular time-sharing window is left out of the cycle (listed in
+    ``meta["skipped_windows"]``) instead of refusing."""
     rate = float(rate or rig.control.rate)
     dt = 1.0 / rate
     if not rig.beam.actuators:
@@ -163,7 +165,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     rows = (gains.discrete_feedback_rows(design.omega[:n_c], R, dt) if ob.gains == "discrete"
             else gains.feedback_rows(design.omega[:n_c], R))
     Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
-    law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, rows=rows)
+    law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, skip_singular=skip_singular, rows=rows)
     mpv = _mpv(rig)
     W = len(law.windows)
     K = np.zeros((W, m, 2 * n_o))
@@ -182,6 +184,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         "weighting": R, "gains": ob.gains, "control_modes": n_c, "observer_modes": n_o,
         "design_modes": n_all, "windows": [[k + 1 for k in w.modes] for w in law.windows],
         "window_condition": [w.condition for w in law.windows],
+        "skipped_windows": [[k + 1 for k in w[0]] for w in law.skipped],
         "frequencies_hz": (design.omega[:n_o] / (2 * np.pi)).tolist(),
         "actuator_elements": [a.element for a in rig.beam.actuators],
         "moment_per_volt": mpv.tolist(),

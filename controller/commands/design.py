@@ -10,6 +10,8 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="design file to write (.npz)")
     p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default [control] rate)")
     p.add_argument("--json", action="store_true", help="print the design's summary as JSON")
+    p.add_argument("--skip-singular", action="store_true",
+                   help="leave singular time-sharing windows out of the cycle instead of refusing")
     p.set_defaults(func=run)
 
 
@@ -43,12 +45,22 @@ def run(args) -> int:
     from controller import runtime_design as rd
     from plant_emulator import rig as rigmod
 
+    import sys
+
+    from controller import design_checks
+
     r = rigmod.load(args.rig)
-    d = rd.build(r, args.rate)
+    d = rd.build(r, args.rate, skip_singular=args.skip_singular)
     d.meta["clamp_v"] = d.clamp.tolist()
     d.save(args.output)
+    # Warnings on stderr (modes above Nyquist, observer poles the sensors cannot damp).
+    warns = design_checks.warnings_for(d)
+    for w in warns:
+        print(w, file=sys.stderr)
+    if d.meta.get("skipped_windows"):
+        print(f"warning: singular window(s) left out of the cycle: {d.meta['skipped_windows']}", file=sys.stderr)
     if args.json:
-        print(json.dumps({**d.meta, "file": args.output}, indent=2))
+        print(json.dumps({**d.meta, "file": args.output, "warnings": warns}, indent=2))
     else:
         print("\n".join(describe(d.meta)))
         print(f"  written to {args.output}")
