@@ -49,6 +49,7 @@ class RuntimeRun:
     window: np.ndarray
     clamped: np.ndarray
     loads: np.ndarray  # (N, n_free) actuators' nodal loads [N m]
+    clipped: np.ndarray  # (N,) the command after sample k was clipped on some channel
 
 
 def rig_of(d: RuntimeDesign, rig: str | None = None) -> rigmod.Rig:
@@ -120,6 +121,7 @@ def simulate(d: RuntimeDesign, plant: Plant, horizon: float, controlled: bool = 
     q, qd = np.zeros((N, n)), np.zeros((N, n))
     V, Vc, win = np.zeros((N, m)), np.zeros((N, m)), np.zeros(N, dtype=int)
     clamped = np.zeros(m, dtype=int)
+    clipped = np.zeros(N, dtype=bool)
     forces = np.zeros(truth.n_nodes)
     x = np.zeros(S)
     v_sent = np.zeros(m)  # the setpoint the amplifier holds from this sample on (0 V at arm)
@@ -135,6 +137,7 @@ def simulate(d: RuntimeDesign, plant: Plant, horizon: float, controlled: bool = 
             nxt = np.where(np.isnan(cmd), 0.0, np.clip(cmd, -lim, lim))
             over = ~(np.abs(cmd) <= lim)
             clamped += over
+            clipped[k] = over.any()
             win[k] = d.window_at(k)
         else:
             cmd = nxt = np.zeros(m)
@@ -147,7 +150,7 @@ def simulate(d: RuntimeDesign, plant: Plant, horizon: float, controlled: bool = 
         v_sent = nxt
     delta, delta_dot = q @ plant.Phi.T, qd @ plant.Phi.T
     return RuntimeRun(np.arange(N) * dt, dt, q, qd, delta, delta_dot, V, Vc, win, clamped,
-                      V @ plant.loads_per_volt.T)
+                      V @ plant.loads_per_volt.T, clipped)
 
 
 def summary(r: RuntimeRun, plant: Plant) -> dict:
@@ -161,7 +164,18 @@ def summary(r: RuntimeRun, plant: Plant) -> dict:
         "peak_voltage_v": np.max(np.abs(r.v), axis=0).tolist(),
         "clamped_samples": int(np.sum(r.clamped)),
         "clamped_per_actuator": r.clamped.tolist(),
+        "longest_clamped_run_s": longest_clamped_run(r) * r.dt,
     }
+
+
+def longest_clamped_run(r: RuntimeRun) -> int:
+    """Most consecutive steps whose command was clipped on some channel (the runtime stops as
+    ``saturated`` when that lasts ``Options.saturation_time``)."""
+    best = run = 0
+    for o in r.clipped:
+        run = run + 1 if o else 0
+        best = max(best, run)
+    return best
 
 
 def mode_tip_rms(r: RuntimeRun, plant: Plant, node: int | None = None) -> np.ndarray:

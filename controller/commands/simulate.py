@@ -137,6 +137,11 @@ def run_design(args) -> int:
     for r, a, b in zip(roles, tip_u, tip_c):
         r["late_rms_at_load_node_m"] = {"uncontrolled": float(a), "controlled": float(b)}
     warns = design_checks.warnings_for(d, plant.frequencies_hz)
+    from controller.runtime import Options
+
+    if out["longest_clamped_run_s"] >= Options().saturation_time:
+        warns.append(f"warning: every command clamped for {out['longest_clamped_run_s']:.3g} s: the runtime's "
+                     f"saturation guard ({Options().saturation_time:g} s) would stop this run as 'saturated'")
     out.update({"design": args.rig, "rig": rig.name, "rate_hz": 1 / d.dt, "dt_s": d.dt, "horizon_s": horizon,
                 "interval_steps": d.interval_steps, "windows": d.meta.get("windows"),
                 "voltage_clamp_v": d.clamp.tolist(), "modes": roles, "warnings": warns,
