@@ -57,28 +57,31 @@ def observer_poles(d) -> list[dict]:
     s = np.log(z.astype(complex)) / d.dt
     w = np.abs(s)
     zeta = np.where(w > 0, -s.real / np.maximum(w, 1e-300), 1.0)
-    # Open-loop poles of mode i: exp(+-j w_i dt) (from A itself, which also covers damping).
-    zo = np.linalg.eigvals(d.A)
+    # Open-loop poles of mode i: exp(+-j w_i dt), aliased by the exponential itself.
     fd = _freqs_hz(d)
-    mode_of_open = [int(np.argmin(np.abs(np.abs(np.angle(p)) / (2 * np.pi * d.dt) - fd))) for p in zo]
+    zo = np.exp(1j * 2 * np.pi * fd * d.dt)
     out = []
     for zk, zt, wk in zip(z, zeta, w):
-        j = int(np.argmin(np.abs(zo - zk)))
+        near = np.minimum(np.abs(zo - zk), np.abs(np.conj(zo) - zk))
         out.append({"z_abs": float(abs(zk)), "frequency_hz": float(wk / (2 * np.pi)), "damping": float(zt),
-                    "nearest_mode": mode_of_open[j] + 1 if j < len(mode_of_open) and n else None})
+                    "nearest_mode": int(np.argmin(near)) + 1 if n else None})
     return out
 
 
 def warnings_for(d, truth_freqs_hz=None) -> list[str]:
-    """One line per problem: modes above Nyquist, observer poles with near-zero damping."""
+    """One line per problem: modes above Nyquist (one line for them all), observer poles with
+    near-zero damping."""
     out = []
     nyq = 0.5 / d.dt
-    for r in mode_roles(d, truth_freqs_hz):
-        if r["above_nyquist"]:
-            alias = abs(r["frequency_hz"] - round(r["frequency_hz"] * d.dt) / d.dt)
-            out.append(f"warning: mode {r['mode']} ({r['frequency_hz']:.1f} Hz) is above the loop's Nyquist "
-                       f"frequency ({nyq:.0f} Hz at {1 / d.dt:g} Hz): the loop sees it aliased at {alias:.0f} Hz "
-                       f"and cannot control it ({r['role']})")
+    high = [r for r in mode_roles(d, truth_freqs_hz) if r["above_nyquist"]]
+    if high:
+        def alias(f):
+            return abs(f - round(f * d.dt) / d.dt)
+        what = ", ".join(f"{r['mode']} ({r['frequency_hz']:.0f} Hz, seen at {alias(r['frequency_hz']):.0f} Hz)"
+                         for r in high[:4]) + (f" and {len(high) - 4} more" if len(high) > 4 else "")
+        roles = sorted({r["role"] for r in high})
+        out.append(f"warning: mode(s) {what} above the loop's Nyquist frequency ({nyq:.0f} Hz at {1 / d.dt:g} Hz): "
+                   f"the loop sees them aliased and cannot control them ({', '.join(roles)})")
     seen = set()
     for p in sorted(observer_poles(d), key=lambda p: p["damping"]):
         if p["damping"] >= MIN_OBSERVER_DAMPING:
@@ -87,7 +90,9 @@ def warnings_for(d, truth_freqs_hz=None) -> list[str]:
         if key in seen:  # conjugate pair
             continue
         seen.add(key)
-        out.append(f"warning: observer pole at {p['frequency_hz']:.1f} Hz has damping {p['damping']:.2g} "
-                   f"(|z| = {p['z_abs']:.6f}): the sensors barely see mode {p['nearest_mode']}; is a sensor on "
-                   "its node line, or the mode above Nyquist? Its estimate will not converge")
+        tau = -d.dt / np.log(max(min(p["z_abs"], 1 - 1e-16), 1e-300))
+        out.append(f"warning: observer pole at {p['frequency_hz']:.1f} Hz has damping {p['damping']:.2g}: the "
+                   f"observer hardly corrects its estimate of mode {p['nearest_mode']} (error time constant "
+                   f"{tau:.3g} s). The sensors barely see that mode: a sensor on its node line, a mode above "
+                   "Nyquist, or too little [observer] process_noise for the sensors' noise")
     return out

@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-MAX_POINTS = 2500  # per line: more is invisible at this size and slow to draw
+MAX_POINTS = 1000  # per line: a panel is ~450 px wide; more is invisible and slow to draw
 SHOW_CYCLES = 3  # time-sharing cycles drawn in the window panel
 
 
@@ -41,10 +41,16 @@ def from_sim(r) -> Histories:
     """:class:`Histories` of an offline :class:`~controller.simulation.SimResult`."""
     cols = r.translation_columns()
     law = r.member.law
-    labels = [("modes " + ", ".join(str(k + 1) for k in w.modes)) for w in law.windows] if law else ["off"]
+    labels = [mode_label([k + 1 for k in w.modes]) for w in law.windows] if law else ["off"]
     steps = max(1, int(round(law.interval / r.dt))) if law is not None and len(law.windows) > 1 else 1
     return Histories(r.t, r.delta[:, cols], [int(n) for n in r.node_of_column()[cols]], r.v,
                      [a.element for a in r.member.plant.beam.spec.actuators], r.window, labels, steps)
+
+
+def mode_label(modes) -> str:
+    """``mode 1`` / ``modes 1, 2`` (1-based)."""
+    modes = list(modes)
+    return ("mode " if len(modes) == 1 else "modes ") + ", ".join(map(str, modes))
 
 
 def _h(r) -> Histories:
@@ -134,7 +140,7 @@ def _windows(ax, h: Histories) -> None:
                      f"step(s) = {W * h.interval_steps * dt * 1e3:.3g} ms", fontsize=9)
     t = h.t[:n] * 1e3
     ax.step(t, h.window[:n] + 1, where="post", lw=1.0, color="k")
-    if W <= 1 or n < 200:
+    if n < 200:
         ax.plot(t, h.window[:n] + 1, ".", ms=3, color="k")
     ax.set_yticks(range(1, W + 1))
     ax.set_yticklabels([f"{i + 1}: {lab}" for i, lab in enumerate(h.window_labels)], fontsize=7)

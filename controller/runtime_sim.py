@@ -28,7 +28,6 @@ from plant_emulator.amplifier import Amplifier
 from plant_emulator.sensors import SensorBank, output_matrix
 
 from .design_file import RuntimeDesign
-from .plotting import Histories
 
 
 @dataclass
@@ -187,14 +186,17 @@ def mode_tip_rms(r: RuntimeRun, plant: Plant, node: int | None = None) -> np.nda
     return np.sqrt(np.mean(r.q[late] ** 2, axis=0)) * np.abs(plant.truth.Y[node - 1])
 
 
-def histories(r: RuntimeRun, plant: Plant, d: RuntimeDesign) -> Histories:
-    """What the figures draw (deflections at the rig's free translation DOFs)."""
+def histories(r: RuntimeRun, plant: Plant, d: RuntimeDesign):
+    """What the figures draw, a :class:`controller.plotting.Histories` (deflections at the rig's
+    free translation DOFs)."""
+    from .plotting import Histories, mode_label  # matplotlib only when drawing
+
     ycols = np.flatnonzero(plant.free % 2 == 0)
     nodes = [int(plant.free[c] // 2 + 1) for c in ycols]
     W = d.n_windows
     wins = d.meta.get("windows")
     if isinstance(wins, list) and len(wins) == W:
-        labels = ["modes " + ", ".join(map(str, w)) for w in wins]
+        labels = [mode_label(w) for w in wins]
     else:
         labels = [f"window {i + 1}" for i in range(W)]
     return Histories(r.t, r.delta[:, ycols], nodes, r.v, [a.element for a in plant.rig.beam.actuators],

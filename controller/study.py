@@ -21,7 +21,7 @@ from plant_emulator.materials import G1278, KYNAR, PZT, STEEL, ALUMINIUM
 
 from . import indices, offline, placement, stability
 from .laws import DesignError
-from .simulation import Load, Member, simulate
+from .simulation import Load, Member, SimResult, simulate
 
 THICKNESSES_MM = [0.525, 1.05, 2.1, 4.2, 8.4]
 WEIGHTINGS = [1, 20, 35, 50, 100, 200]
@@ -41,6 +41,12 @@ PAPER_T6_UD_READ = [0.204, 0.778, 1.017, 1.195, 1.5826, 1.9920]
 
 READINGS = ("paper", "piezohil")
 READING_LABEL = {"paper": "paper reading", "piezohil": "piezohil"}
+
+
+def _cut(r: SimResult, n: int) -> SimResult:
+    """The first ``n`` samples of a run."""
+    return SimResult(r.t[:n], r.dt, r.U[:n], r.U_dot[:n], r.F[:n], r.v[:n], r.window[:n],
+                     r.clamped.copy(), r.member)
 
 
 def _elements(els) -> str:
@@ -96,6 +102,7 @@ class Study:
         self.pending: list = []
         self.tables: list[Table] = []
         self.base = {n: rigmod.load(n) for n in ("steel-cantilever", "aluminium-cantilever", "overhung-steel")}
+        self._free_runs: dict = {}
 
     def _tick(self, label: str) -> None:
         if self.progress is not None:
@@ -109,7 +116,7 @@ class Study:
         except DesignError as exc:
             self._tick(label)
             return {"case": label, "reading": reading, "error": str(exc)}
-        u, c = offline.run_pair(s)
+        u, c = self._uncontrolled(s), offline.run(s)
         sc, su = indices.summary(c), indices.summary(u)
         row = {"case": label, "reading": reading}
         for k in ("U_d", "U_c", "U_E"):
@@ -137,10 +144,14 @@ class Study:
 
     def both(self, rig, label: str, figure: str | None = None, title: str = "", printed: dict | None = None,
              **extra) -> list[dict]:
-        """Rows of one case under both readings, each with the paper's printed values beside it."""
+        """Rows of one case under both readings, each with the paper's printed values beside it.
+        Figures: the paper reading's always (the reproduction, to set beside the paper's figures);
+        piezohil's for two-actuator cases only, where the readings differ in stability (drawing
+        every case twice would double the study's time)."""
         rows = []
+        two = len(rig.beam.actuators) > 1
         for reading in READINGS:
-            row = self.case(rig, label, figure, title, reading)
+            row = self.case(rig, label, figure if reading == "paper" or two else None, title, reading)
             row.update(extra)
             row["reading"] = READING_LABEL[reading]
             if printed:
@@ -151,6 +162,17 @@ class Study:
                     row["U_d / printed"] = f"{100 * (row['U_d'] / ref - 1):+.1f} %"
             rows.append(row)
         return rows
+
+    def _uncontrolled(self, s: offline.Setup) -> SimResult:
+        """The uncontrolled run of ``s``: it depends on the beam, the load, the step and the
+        horizon only, so both readings and every R of a study share one (cut to the horizon)."""
+        key = (repr(s.rig.beam), s.load, s.rig.control.damping, s.dt, s.rig.control.plant_modes)
+        n = int(round(s.horizon / s.dt))
+        hit = self._free_runs.get(key)
+        if hit is None or len(hit.t) < n:
+            m = Member(s.plant, None, s.load, s.rig.control.damping, s.voltage_limits)
+            hit = self._free_runs[key] = simulate([m], s.dt, max(s.horizon, 0.2))[0]
+        return hit if len(hit.t) == n else _cut(hit, n)
 
     def _draw(self, name: str, *args) -> None:
         from . import plotting
@@ -398,9 +420,9 @@ class Study:
                     row[f"{lab} (dB)"] = float(db[i, k])
                 row["peak V"] = float(np.max(np.abs(c.v)))
                 t.rows.append(row)
-            if not self.figures:
+            if not self.figures or rd != "paper":  # piezohil's sine figures: not worth doubling the time
                 continue
-            tag = "" if rd == "paper" else f"_{rd}"
+            tag = ""
             for r0, idx, name, title in ((0, ylab, f"sinusoid_linear{tag}.png", "Fig. 19-a: linear DOFs"),
                                          (1, tlab, f"sinusoid_angular{tag}.png", "Fig. 19-b: angular DOFs")):
                 self._draw("attenuation", freqs, db[:n, idx], [labels[k] for k in idx], self.out / name,
@@ -411,7 +433,7 @@ class Study:
                 path = self.out / f"sinusoid_{w}rad{tag}.png"
                 self._draw("time_histories", res[nr * i], res[nr * i + 1 + j], path,
                            f"steel cantilever, 0.1 N sine at {w / (2 * np.pi):.1f} Hz (Fig. 18's {w} rad/s), "
-                           f"{READING_LABEL[rd]}")
+                           f"{READING_LABEL[rd]}", s.voltage_limits)
                 t.rows[first + i]["_figure"] = str(path)
         return self.add(t)
 

@@ -102,8 +102,9 @@ def test_mode_roles_and_nyquist_warning(tmp_path):
     nyq = [r["mode"] for r in roles if r["above_nyquist"]]
     assert nyq == [r["mode"] for r in roles if r["frequency_hz"] > 2500.0] and nyq
     text = "\n".join(design_checks.warnings_for(d, plant.frequencies_hz))
-    for k in nyq:
-        assert f"mode {k} (" in text
+    for k in nyq[:4]:
+        assert f"{k} (" in text
+    assert "above the loop's Nyquist frequency (2500 Hz at 5000 Hz)" in text
 
 
 NODE_LINE = '''
@@ -155,11 +156,11 @@ def test_sensor_on_a_node_line_is_reported_by_design_and_simulate(tmp_path, cli)
     r = cli("design", str(p), "-o", str(out), "--skip-singular", check=True)
     assert "left out of the cycle" in r.stderr
     for k in (2, 4):
-        assert f"barely see mode {k};" in r.stderr
+        assert f"estimate of mode {k} (error time constant" in r.stderr
     r = cli("simulate", str(out), "--json", check=True)
     js = json.loads(r.stdout)
-    assert any("barely see mode 2;" in w for w in js["warnings"])
-    assert "barely see mode 2;" in r.stderr
+    assert any("estimate of mode 2 (" in w for w in js["warnings"])
+    assert "estimate of mode 2 (" in r.stderr
 
 
 def test_simulate_design_file_command(tmp_path, cli):
