@@ -73,13 +73,15 @@ class Table:
         out.append("| " + " | ".join(self.columns) + " |")
         out.append("|" + "---|" * len(self.columns))
         for r in self.rows:
-            out.append("| " + " | ".join(_fmt(r.get(c, "")) for c in self.columns) + " |")
+            out.append("| " + " | ".join(_fmt(r.get(c, ""), c) for c in self.columns) + " |")
         if self.figures:
             out += ["", "Figures: " + ", ".join(f"[{Path(f).name}]({Path(f).name})" for f in self.figures)]
         return "\n".join(out) + "\n"
 
 
-def _fmt(v) -> str:
+def _fmt(v, column: str = "") -> str:
+    if column == "cycle radius" and isinstance(v, float):
+        return f"{v:.5f}"  # 1.00003 (growing) must not print as 1
     if isinstance(v, float):
         if v == 0:
             return "0"
