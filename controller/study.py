@@ -40,6 +40,8 @@ PAPER_PEAKS = {1: (1.26e-5, 236.0), 35: (1.47e-5, 11.3)}  # R: (max amplitude m,
 PAPER_T6_UD_READ = [0.204, 0.778, 1.017, 1.195, 1.5826, 1.9920]
 
 READINGS = ("paper", "piezohil")
+#: A cycle radius above 1 - this is "not decaying" (undamped to rounding, or growing).
+NOT_DECAYING_TOL = 1e-9
 READING_LABEL = {"paper": "paper reading", "piezohil": "piezohil"}
 
 
@@ -225,8 +227,8 @@ class Study:
         base = self.base["steel-cantilever"]
         cases = [[1, 2], [1, 3], [2, 3]] if two else [[1], [2], [3]]
         t = Table("location_two" if two else "location_one",
-                  ("Table 5 - two" if two else "Table 4 - one") +
-                  " PZT actuator(s) of 4.2 mm: effect of location (steel cantilever, R = 50)",
+                  ("Table 5 - two PZT actuators" if two else "Table 4 - one PZT actuator") +
+                  " of 4.2 mm: effect of location (steel cantilever, R = 50)",
                   self._columns("elements", not two))
         for i, els in enumerate(cases):
             r = offline.with_actuators(base, els, thickness=4.2e-3, material=PZT)
@@ -322,13 +324,15 @@ class Study:
         return cases
 
     def interval_robustness(self) -> Table:
-        """How many of the paper's configurations each interval rule leaves unstable."""
+        """How many of the paper's configurations each interval rule leaves undamped or growing
+        (cycle radius within 1e-9 of 1 or above: a radius of exactly 1 rounds either way)."""
         cases = self.paper_configurations()
         rules = [("1 step", 1), ("2 steps", 2), ("10 steps (one period of the fastest mode)", 10), ("50 steps", 50),
                  ("auto (fastest-decaying scan)", None)]
-        cols = ["interval rule", "unstable", "median decay rate (1/s)", "unstable cases"]
+        cols = ["interval rule", "not decaying", "median decay rate (1/s)", "cases not decaying"]
         t = Table("interval_rules", f"Time-sharing interval rules over the paper's {len(cases)} impulse "
-                  "configurations: linear stability of the sampled, time-shared loop", cols)
+                  "configurations: linear stability of the sampled, time-shared loop (not decaying: cycle radius "
+                  "within 1e-9 of 1, an undamped mode, or above)", cols)
         setups = [(name, offline.setup(r)) for name, r in cases]
         for label, k in rules:
             bad, rates = [], []
@@ -336,10 +340,10 @@ class Study:
                 law = s.law if k is None else replace(s.law, interval=k * s.dt)
                 st = stability.check(s.plant, law, s.dt)
                 rates.append(st.decay_rate)
-                if not st.stable:
+                if st.radius >= 1.0 - NOT_DECAYING_TOL:
                     bad.append(name)
-            t.rows.append({"interval rule": label, "unstable": len(bad),
-                           "median decay rate (1/s)": float(np.median(rates)), "unstable cases": "; ".join(bad) or "-"})
+            t.rows.append({"interval rule": label, "not decaying": len(bad),
+                           "median decay rate (1/s)": float(np.median(rates)), "cases not decaying": "; ".join(bad) or "-"})
             self._tick(f"interval rule {label}")
         return self.add(t)
 
