@@ -502,6 +502,12 @@ class Study:
             indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
 
+def _one_blas_thread() -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+
+
 def run(out: Path | None, figures: bool = True, progress: bool = True) -> tuple[list[Table], float]:
     """Run every study; figures are drawn by two worker processes while this one computes."""
     import multiprocessing
@@ -509,16 +515,22 @@ def run(out: Path | None, figures: bool = True, progress: bool = True) -> tuple[
 
     from tqdm import tqdm
 
+    from threadpoolctl import threadpool_limits
+
     t0 = time.perf_counter()
     bar = tqdm(total=Study.N_CASES, desc="study paper", unit="run", disable=not progress, leave=False)
-    pool = ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork")) if figures else None
-    try:
-        st = Study(out, figures, bar, pool)
-        st.run_all()
-        st.finish()
-    finally:
-        if pool is not None:
-            pool.shutdown()
-        bar.close()
+    # One BLAS thread: the study's matrices are 12x12 to 20x20, where OpenBLAS's threads only
+    # contend (measured with the machine under load 15: 41.8 s with threads, 10.4 s without).
+    with threadpool_limits(limits=1):
+        pool = ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_one_blas_thread) if figures else None
+        try:
+            st = Study(out, figures, bar, pool)
+            st.run_all()
+            st.finish()
+        finally:
+            if pool is not None:
+                pool.shutdown()
+            bar.close()
     st.write()
     return st.tables, time.perf_counter() - t0
