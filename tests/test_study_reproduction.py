@@ -81,3 +81,14 @@ def test_the_papers_conclusions_hold_in_the_paper_reading():
     # R = 1 and R = 35 peaks: the paper prints 1.26e-5 m and 1.47e-5 m (within 2 %).
     assert w[0]["peak_displacement_m"] == pytest.approx(1.26e-5, rel=0.02)
     assert w[2]["peak_displacement_m"] == pytest.approx(1.47e-5, rel=0.02)
+
+
+def test_simulate_command_paper_reading(cli):
+    import json
+
+    js = json.loads(cli("simulate", "steel-cantilever", "--reading", "paper", "--json", check=True).stdout)
+    assert js["reading"] == "paper" and js["horizon_s"] == 0.1
+    assert js["time_sharing_interval_s"] == pytest.approx(js["dt_s"], rel=1e-12)
+    assert js["U_d"] * 1e9 == pytest.approx(1.195, rel=0.05)  # Table 2 at 4.2 mm, printed
+    bad = cli("simulate", "steel-cantilever", "--reading", "paper", "--horizon", "0.2")
+    assert bad.returncode == 2 and "--reading paper fixes" in bad.stderr and "Traceback" not in bad.stderr
