@@ -434,11 +434,11 @@ class Study:
                 self._draw("attenuation", freqs, db[:n, idx], [labels[k] for k in idx], self.out / name,
                            f"{title} ({READING_LABEL[rd]})")
                 t.rows[first + r0]["_figure"] = str(self.out / name)
-            for q, w in enumerate((100, 900, 3100)):
+            for q, (w, fig) in enumerate(((100, "18-a"), (900, "18-b"), (3100, "18-c"))):
                 i = n + q
                 path = self.out / f"sinusoid_{w}rad{tag}.png"
                 self._draw("time_histories", res[nr * i], res[nr * i + 1 + j], path,
-                           f"steel cantilever, 0.1 N sine at {w / (2 * np.pi):.1f} Hz (Fig. 18's {w} rad/s), "
+                           f"steel cantilever, 0.1 N sine at {w / (2 * np.pi):.1f} Hz (Fig. {fig}), "
                            f"{READING_LABEL[rd]}", s.voltage_limits)
                 t.rows[first + i]["_figure"] = str(path)
         return self.add(t)
