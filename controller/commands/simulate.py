@@ -120,7 +120,14 @@ def run_design(args) -> int:
     if args.reading != "piezohil" or args.skip_singular:
         raise UsageError("--reading and --skip-singular apply to rig simulations (use `design --skip-singular`)")
     d = RuntimeDesign.load(args.rig)
-    rig = runtime_sim.rig_of(d, args.rig_file)
+    from plant_emulator.rig import RigError
+
+    try:
+        rig = runtime_sim.rig_of(d, args.rig_file)
+    except RigError as exc:
+        if args.rig_file:
+            raise
+        raise UsageError(f"{args.rig}: the rig it was designed for: {exc} (give it with --rig-file)") from None
     horizon = rig.control.horizon if args.horizon is None else args.horizon
     if not horizon > 0:
         raise UsageError("--horizon must be positive")
