@@ -173,5 +173,8 @@ def test_simulate_design_file_command(tmp_path, cli):
     js = json.loads(cli("simulate", str(f), "--json", "--horizon", "0.05", check=True).stdout)
     assert js["truth_modes"] == 12 and len(js["modes"]) == 12
     assert js["U_d"] < js["uncontrolled"]["U_d"] and js["clamped_samples"] == 0
+    noisy = json.loads(cli("simulate", str(f), "--json", "--horizon", "0.05", "--noise", check=True).stdout)
+    # The emulator's ADC noise (1e-8 strain RMS) perturbs the run but not its outcome.
+    assert noisy["noise"] and noisy["U_d"] != js["U_d"] and noisy["U_d"] == pytest.approx(js["U_d"], rel=0.05)
     bad = cli("simulate", str(f), "--weighting", "3")
     assert bad.returncode == 2 and "design file" in bad.stderr and "Traceback" not in bad.stderr
