@@ -1,14 +1,13 @@
 """Fault injection on any link: a wrapper, not a fork of the link code.
 
 ``wrap(link, "loss=0.01,burst=0.001:20,delay=0.0002,jitter=0.0001,dup=0.001,reorder=0.001,flip=1e-4,die=5")``
-returns a :class:`FaultyLink` that behaves as ``link`` except that what it *transmits* is damaged,
-(delay and jitter excepted: they hold what it receives, see below)
-frame by frame, on the transport's write path (after encoding, so the peer's decoders meet the damage:
-COBS, CRC-32, delimiter resync, reassembly and field checks):
-
-- stream links (serial, pty): the link's ``_write`` is wrapped; a frame is one COBS packet with its
-  ``0x00`` delimiter;
-- CAN links: the link's ``bus`` is wrapped; a frame is one ``can.Message``.
+returns a :class:`FaultyLink`, itself a :class:`~firmware_protocol.links.Link`, that behaves as ``link``
+except that what it *transmits* is damaged (delay and jitter excepted: they hold what it receives, see
+below), frame by frame, between the inner link's ``encode`` and its ``transmit`` (the link contract's
+transmit hook: after encoding, so the peer's decoders meet the damage: COBS, CRC-32, delimiter resync,
+reassembly and field checks). A frame is one COBS packet with its ``0x00`` delimiter on stream links
+(serial, pty), one ``can.Message`` on CAN links. Wrappers compose: ``wrap(wrap(link, a), b)`` applies
+``b``'s damage, then ``a``'s.
 
 Faults, each applied independently per frame in this order, with one seeded ``random.Random``:
 
@@ -42,9 +41,9 @@ import heapq
 import math
 import random
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
-from .links.base import LinkClosed
+from .links.base import MORE, Link, LinkClosed
 from .messages import Message
 
 __all__ = ["FaultSpec", "FaultCounters", "FaultyLink", "parse_spec", "wrap", "flip_bits"]
@@ -206,14 +205,18 @@ class _BitFlipper:
         return out
 
 
-class FaultyLink:
-    """``inner`` with faults injected on its transmit path (see the module docstring).
+class FaultyLink(Link):
+    """``inner`` (any :class:`Link`, a FaultyLink too) with faults injected between its ``encode``
+    and its ``transmit`` and on what its ``recv`` returns (see the module docstring).
 
-    Everything not overridden is the inner link's (``counters``, ``scales``, ``handshake``,
-    ``peer_url``, ``url``, ``role``...)."""
+    A Link itself: ``send``/``recv``/``recv_all`` are the base templates over this wrapper's
+    hooks. The state of the link (``counters``, ``scales``, ``handshake``, ``closed``, ``role``,
+    ``url``, ``peer_url``, ``write_timeout``) is the inner link's; other attributes (``codec``...) are
+    looked up on the inner link."""
 
-    def __init__(self, inner, spec: FaultSpec | str):
-        self.__dict__["inner"] = inner  # before anything touches __getattr__
+    def __init__(self, inner: Link, spec: FaultSpec | str):
+        super().__init__()
+        self.inner = inner
         self.spec = parse_spec(spec) if isinstance(spec, str) else spec
         self.faults = FaultCounters()
         self.rng = random.Random(self.spec.seed)
@@ -223,47 +226,55 @@ class FaultyLink:
         self._die_at = self._t0 + self.spec.die
         self._dead = False
         self._burst_left = 0
-        self._held = None  # a frame held back for reordering
+        self._held: list | None = None  # frames held back for reordering
         self._queue: list = []  # (release time, order, message) of delayed received messages
         self._delaying = bool(self.spec.delay or self.spec.jitter)
         self._order = 0
         self._last_release = 0.0
-        if hasattr(inner, "bus"):  # CAN
-            self._kind = "can"
-            self._bus = inner.bus
-            inner.bus = _BusProxy(inner.bus, self)
-            self._raw_write = self._bus.send
-        elif hasattr(inner, "_write"):  # stream: serial / pty
-            self._kind = "stream"
-            self._raw_write = inner._write
-            inner._write = self._write_stream
-        else:
-            raise TypeError(f"cannot inject faults into {type(inner).__name__}: no _write or bus")
 
-    # ------------------------------------------------------------------ pass-through
+    # ------------------------------------------------------------------ the inner link's state
     def __getattr__(self, name):  # only for attributes not found on the wrapper itself
-        return getattr(self.__dict__["inner"], name)
+        if name == "inner":  # not set yet (during __init__) or gone: no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    role = property(lambda self: self.inner.role)
+    url = property(lambda self: self.inner.url)
+    peer_url = property(lambda self: self.inner.peer_url)
+    counters = property(lambda self: self.inner.counters)
+    scales = property(lambda self: self.inner.scales)
+    closed = property(lambda self: self.inner.closed)
+
+    @property
+    def handshake(self):
+        return self.inner.handshake
+
+    @handshake.setter
+    def handshake(self, hs) -> None:
+        self.inner.handshake = hs
 
     @property
     def write_timeout(self) -> float:
         return self.inner.write_timeout
 
     @write_timeout.setter
-    def write_timeout(self, v: float) -> None:
-        self.inner.write_timeout = v
+    def write_timeout(self, s: float) -> None:
+        self.inner.write_timeout = s
 
     @property
-    def dead(self) -> bool:
-        return self._check_death()
+    def _write_timeout(self) -> float:  # what the base send template reads
+        return self.inner.write_timeout
 
     def __repr__(self) -> str:
         return f"<FaultyLink {self.spec} on {self.inner!r}>"
 
-    def __enter__(self):
-        return self
+    def close(self) -> None:
+        self._queue.clear()
+        self._held = None
+        self.inner.close()
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def _close(self) -> None:  # close() above does it all
+        pass
 
     # ------------------------------------------------------------------ death
     def _check_death(self) -> bool:
@@ -282,114 +293,33 @@ class FaultyLink:
                 self.inner.close()
         return self._dead
 
-    # ------------------------------------------------------------------ Link
-    def send(self, msg: Message) -> None:
+    def _died(self) -> LinkClosed:
+        return LinkClosed(f"{self.inner.url}: link died (fault injection)")
+
+    # ------------------------------------------------------------------ the transmit path
+    def encode(self, msg: Message) -> list:
+        return self.inner.encode(msg)
+
+    def transmit(self, frames, timeout: float) -> None:
+        """One message's frames through the faults, then what survives to the inner link."""
         if self._check_death():
             if self.spec.die_mode == "close":
-                raise LinkClosed(f"{self.inner.url}: link died (fault injection)")
+                raise self._died()
             self.faults.dead_dropped_tx += 1
             return
         self.faults.messages += 1
-        self.inner.send(msg)
-
-    def recv(self, timeout: float | None = None):
-        if self._check_death():
-            return self._dead_recv(timeout)
-        if not self._delaying:
-            return self.inner.recv(timeout)
-        q, mono, inner = self._queue, time.monotonic, self.inner
-        end = None if timeout is None else mono() + timeout
-        while True:
-            now = mono()
-            while True:  # take in what has arrived, each with its release time
-                m = inner.recv(0)
-                if m is None:
-                    break
-                self._hold(m, now)
-            if q and q[0][0] <= now:
-                t, _, m = heapq.heappop(q)
-                return m
-            if end is not None and now >= end:
-                return None
-            wait = None if end is None else end - now
-            if q:
-                wait = q[0][0] - now if wait is None else min(wait, q[0][0] - now)
-            m = inner.recv(max(0.0, wait) if wait is not None else None)
-            if m is not None:
-                self._hold(m, mono())
-
-    def _hold(self, m, now: float) -> None:
-        s, f = self.spec, self.faults
-        d = s.delay + s.jitter * self._rx_rng.random()
-        t = max(now + d, self._last_release)  # order kept
-        self._last_release = t
-        f.delayed += 1
-        f.delay_s_total += t - now
-        if m.rx_time is not None:
-            m.rx_time += t - now  # as if it had arrived then
-        self._order += 1
-        heapq.heappush(self._queue, (t, self._order, m))
-
-    def recv_all(self) -> list:
-        if self._check_death():
-            self._dead_recv(0)
-            return []
-        if not self._delaying:
-            return self.inner.recv_all()
-        out = []
-        while True:
-            m = self.recv(0)
-            if m is None:
-                return out
-            out.append(m)
-
-    def _dead_recv(self, timeout: float | None):
-        """A dead link: discard whatever arrives, deliver nothing (close mode: raise)."""
-        if self.spec.die_mode == "close":
-            raise LinkClosed(f"{self.inner.url}: link died (fault injection)")
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            try:
-                m = self.inner.recv(0)
-            except LinkClosed:
-                raise
-            if m is not None:
-                self.faults.dead_dropped_rx += 1
-                continue
-            if end is not None and time.monotonic() >= end:
-                return None
-            time.sleep(min(0.001, max(0.0, end - time.monotonic())) if end is not None else 0.001)
-
-    def close(self) -> None:
-        self._queue.clear()
-        self._held = None
-        self.inner.close()
-
-    # ------------------------------------------------------------------ the write path
-    def _write_stream(self, data: bytes) -> None:
-        parts = bytes(data).split(b"\x00")
-        tail = parts.pop()  # b"" for whole frames (the encoder writes only whole frames)
-        frames = [p + b"\x00" for p in parts]
-        if tail:
-            frames.append(tail)
-        out: list[bytes] = []
+        out: list = []
         for f in frames:
             self._frame(f, out)
         if out:
-            self._raw_write(b"".join(out))
-
-    def _send_can(self, frame, timeout=None) -> None:
-        out: list = []
-        self._frame(frame, out)
-        for f in out:
-            self._raw_write(f)
+            self.inner.transmit(out, timeout)
 
     def _flip(self, frame):
-        if self._kind == "stream":
+        if type(frame) is bytes:  # a stream frame: every bit, the delimiter's too
             pos = self._flipper.positions(8 * len(frame))
             if pos:
                 frame = flip_bits(frame, pos)
-        else:
+        else:  # a can.Message: the 11 ID bits, then the data bytes
             n = len(frame.data)
             pos = self._flipper.positions(11 + 8 * n)
             if pos:
@@ -443,22 +373,58 @@ class FaultyLink:
         f.frames_out += len(copies)
         out.extend(copies)
 
+    # ------------------------------------------------------------------ the receive path
+    def _recv_internal(self, timeout: float | None):
+        if self._check_death():
+            return self._dead_recv(timeout)
+        inner = self.inner
+        if not self._delaying:
+            return inner.recv(timeout)
+        q, mono = self._queue, time.monotonic
+        now = mono()
+        m = inner.recv(0)
+        while m is not None:  # take in what has arrived, each with its release time
+            self._hold(m, now)
+            m = inner.recv(0)
+        if q and q[0][0] <= now:
+            return heapq.heappop(q)[2]
+        if timeout == 0:
+            return None
+        wait = timeout if not q else q[0][0] - now if timeout is None else min(timeout, q[0][0] - now)
+        m = inner.recv(wait)
+        if m is not None:
+            self._hold(m, mono())
+        return MORE  # the template asks again with the time left
 
-class _BusProxy:
-    """A python-can bus whose ``send`` goes through the fault wrapper."""
+    def _hold(self, m, now: float) -> None:
+        s, f = self.spec, self.faults
+        d = s.delay + s.jitter * self._rx_rng.random()
+        t = max(now + d, self._last_release)  # order kept
+        self._last_release = t
+        f.delayed += 1
+        f.delay_s_total += t - now
+        if m.rx_time is not None:
+            m.rx_time += t - now  # as if it had arrived then
+        self._order += 1
+        heapq.heappush(self._queue, (t, self._order, m))
 
-    def __init__(self, bus, owner: FaultyLink):
-        self._bus = bus
-        self._owner = owner
+    def _dead_recv(self, timeout: float | None):
+        """A dead link: take whatever arrives off the wire and discard it (close mode: raise)."""
+        if self.spec.die_mode == "close":
+            raise self._died()
+        m = self.inner.recv(timeout)
+        if m is None:
+            return None
+        self.faults.dead_dropped_rx += 1
+        return MORE
 
-    def send(self, msg, timeout=None) -> None:
-        self._owner._send_can(msg, timeout)
+    def recv_all(self) -> list:
+        if self._delaying or self._check_death():
+            return super().recv_all()
+        return self.inner.recv_all()  # nothing held on receive: the inner link's own drain
 
-    def __getattr__(self, name):
-        return getattr(self._bus, name)
 
-
-def wrap(link, spec: FaultSpec | str | None):
+def wrap(link: Link, spec: FaultSpec | str | None) -> Link:
     """``link`` with the faults of ``spec`` injected, or ``link`` itself when there are none."""
     if spec is None:
         return link
@@ -466,7 +432,3 @@ def wrap(link, spec: FaultSpec | str | None):
     if not s.active:
         return link
     return FaultyLink(link, s)
-
-
-def spec_fields() -> list[str]:
-    return [f.name for f in fields(FaultSpec)]

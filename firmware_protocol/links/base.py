@@ -1,8 +1,20 @@
-"""The link interface (shaped like python-can's ``BusABC``): send, recv with timeout, close, counters."""
+"""The link contract, shaped like python-can's ``BusABC``: template ``send``/``recv`` in the base,
+one small transport hook each (``encode``/``transmit``, ``_recv_internal``) per subclass.
+
+A :class:`Link` never lets an ``OSError`` or a ``can.CanError`` out: a transport that failed (the peer
+closed the pty, the device was unplugged, the interface went down) raises :class:`LinkClosed`; a
+transmit buffer with no room in time drops frames (``counters.tx_dropped``) and ``send`` returns; a
+bad received frame is counted in ``counters`` and skipped. So a caller needs one ``except
+LinkClosed`` for "the link is gone" and nothing else.
+"""
 from __future__ import annotations
 
+import math
+import time
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Sequence
+from typing import Any
 
 from ..counters import Counters
 from ..messages import Handshake, Message
@@ -10,7 +22,17 @@ from ..scaling import ChannelScales
 
 
 class LinkClosed(ConnectionError):
-    """The transport went away (peer closed the pty, device unplugged). Raised by ``recv``."""
+    """The transport went away or failed (link closed here, peer closed the pty, device unplugged,
+    interface down). Raised by ``send`` and ``recv``; the OS or python-can error is its ``__cause__``."""
+
+
+#: What ``_recv_internal`` returns when it consumed input that completed no message yet (a frame of
+#: a multi-frame set, a bad frame, half a serial frame): the template asks again with the time left.
+MORE: Any = type("More", (), {"__repr__": lambda self: "MORE", "__slots__": ()})()
+
+#: A frame as ``encode`` gives it and ``transmit`` takes it: ``bytes`` (one COBS frame with its 0x00
+#: delimiter) on stream links, ``can.Message`` on CAN links.
+Frame = Any
 
 
 class Link(ABC):
@@ -18,9 +40,14 @@ class Link(ABC):
 
     ``recv`` returns complete, decoded messages (with ``rx_time``) or None on timeout; bad frames are
     counted in ``counters`` and never raised. ``recv(0)`` is a cheap non-blocking poll; ``recv_all()``
-    drains everything available now. ``scales`` are the full scales in use (set by the handshake).
-    ``handshake`` is the last Handshake sent or received. ``peer_url`` is what the other process opens
-    (pty links), else None.
+    drains everything available now. ``send(msg, timeout)`` waits at most ``timeout`` s (default
+    :attr:`write_timeout`) for room in the transmit buffer. ``scales`` are the full scales in use (set
+    by the handshake). ``handshake`` is the last Handshake sent or received. ``peer_url`` is what the
+    other process opens (pty links), else None.
+
+    Subclasses give three hooks: ``encode(msg)`` -> frames, ``transmit(frames, timeout)`` and
+    ``_recv_internal(timeout)``, plus ``_close()``. ``encode`` and ``transmit`` are public: a wrapper
+    link (``firmware_protocol.faults.FaultyLink``) damages frames between the two.
     """
 
     role: str
@@ -28,42 +55,114 @@ class Link(ABC):
     scales: ChannelScales
     peer_url: str | None = None
     url: str = ""
+    handshake: Handshake | None = None
+    closed: bool = False
+    _write_timeout: float = 0.05
 
     def __init__(self) -> None:
-        self._pending: deque[Message] = deque()
-        self.handshake: Handshake | None = None
-        self.closed = False
+        self._pending: deque[Message] = deque()  # decoded, not yet returned (a read completed several)
+
+    # ------------------------------------------------------------------ transport hooks
+    @abstractmethod
+    def encode(self, msg: Message) -> Sequence[Frame]:
+        """The frames of ``msg``, in transmit order (counts ``frames_sent``, ``bytes_sent``)."""
 
     @abstractmethod
-    def send(self, msg: Message) -> None:
-        """Encode and send ``msg`` (all its frames)."""
+    def transmit(self, frames: Sequence[Frame], timeout: float) -> None:
+        """Put whole ``frames`` on the wire in order, waiting at most ``timeout`` s in all for room;
+        frames that do not go out in time are dropped and counted in ``counters.tx_dropped``.
+        Raises :class:`LinkClosed` if the transport failed."""
 
     @abstractmethod
+    def _recv_internal(self, timeout: float | None) -> Message | None:
+        """Read what arrives within ``timeout`` s (0: only what is there, None: wait) and decode it:
+        a complete message, :data:`MORE` if input arrived but completed none, None if nothing came.
+        Raises :class:`LinkClosed` if the transport failed; never anything else."""
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+    # ------------------------------------------------------------------ the contract
+    @property
+    def write_timeout(self) -> float:
+        """The longest one ``send`` may wait for room in the transmit buffer, s (finite, >= 0; 0: never
+        wait). What has not gone out by then is dropped (``counters.tx_dropped``), so a peer that stops
+        reading delays the sender at most this long per message. Stream links wait in ``select``;
+        CAN links pass it to python-can's ``bus.send(frame, timeout)`` (frames of one message share
+        it); pyserial ports without a file descriptor use it as the port's ``write_timeout``."""
+        return self._write_timeout
+
+    @write_timeout.setter
+    def write_timeout(self, seconds: float) -> None:
+        s = float(seconds)
+        if not (math.isfinite(s) and s >= 0.0):
+            raise ValueError(f"write_timeout must be a finite number of seconds >= 0, got {seconds!r}")
+        self._write_timeout = s
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        """Encode and transmit ``msg`` (all its frames), waiting at most ``timeout`` s for room
+        (None: :attr:`write_timeout`; unlike python-can, None never means "block")."""
+        if self.closed:
+            raise LinkClosed(f"{self.url}: link is closed")
+        self.transmit(self.encode(msg), self._write_timeout if timeout is None else timeout)
+        self.counters.messages_sent += 1
+        if type(msg) is Handshake:
+            self.handshake = msg
+
     def recv(self, timeout: float | None = None) -> Message | None:
         """The next complete message, waiting at most ``timeout`` s (None: forever, 0: poll)."""
+        if self._pending:
+            m = self._pending.popleft()
+        elif self.closed:
+            raise LinkClosed(f"{self.url}: link is closed")
+        elif timeout == 0:  # the poll of every control cycle: no clock reads
+            internal = self._recv_internal
+            m = internal(0)
+            while m is MORE:
+                m = internal(0)
+            if m is None:
+                return None
+        else:
+            m = self._recv_until(timeout)
+            if m is None:
+                return None
+        if type(m) is Handshake:
+            self.handshake = m
+        return m
+
+    def _recv_until(self, timeout: float | None) -> Message | None:
+        internal = self._recv_internal
+        mono = time.monotonic
+        deadline = None if timeout is None else mono() + timeout
+        left = timeout
+        while True:
+            m = internal(left)
+            if m is not None and m is not MORE:
+                return m
+            if deadline is not None:
+                left = deadline - mono()
+                if left <= 0:
+                    return None
 
     def recv_all(self) -> list[Message]:
         """Every complete message available now, without blocking."""
         out = []
-        while True:
-            m = self.recv(0)
-            if m is None:
-                return out
+        recv = self.recv
+        m = recv(0)
+        while m is not None:
             out.append(m)
-
-    def _note(self, msg: Message) -> Message:
-        if type(msg) is Handshake:
-            self.handshake = msg
-        return msg
-
-    @abstractmethod
-    def _close(self) -> None: ...
+            m = recv(0)
+        return out
 
     def close(self) -> None:
         """Release the transport (idempotent)."""
         if not self.closed:
             self.closed = True
             self._close()
+
+    def _failed(self, exc: BaseException) -> LinkClosed:
+        """The :class:`LinkClosed` for an OS or python-can error of the transport (raise it ``from exc``)."""
+        return LinkClosed(f"{self.url or type(self).__name__}: {type(exc).__name__}: {exc}")
 
     def __enter__(self) -> "Link":
         return self

@@ -10,7 +10,7 @@ from .serial_link import FdStreamLink
 
 class PtyLink(FdStreamLink):
     """Opens ``os.openpty()``; this process uses the master, the peer opens ``peer_url``
-    (``serial:///dev/pts/N``) with a :class:`SerialLink`.
+    (``serial:///dev/pts/N``), which is a :class:`~.serial_link.SerialLink` on the slave.
 
     The slave is put in raw mode at once (before any byte is written) so the line discipline neither
     echoes nor translates bytes, and it stays open here so the master never sees EIO while the peer

@@ -16,7 +16,6 @@ from urllib.parse import parse_qsl, urlencode
 from ..scaling import ChannelScales
 from .base import Link
 
-_OURS = ("node", "fd", "brs")
 PYSERIAL_SCHEMES = ("loop://", "socket://", "rfc2217://", "spy://", "alt://", "hwgrep://", "cp2110://")
 
 
@@ -54,11 +53,13 @@ def parse_can_url(url: str) -> tuple[str, str | None, dict]:
 
 
 def vcan0_up() -> bool:
-    """True if the SocketCAN interface vcan0 exists and is administratively up."""
+    """True if the SocketCAN interface vcan0 exists and is administratively up (``IFF_UP``; a vcan's
+    ``operstate`` reads "unknown" when up, so the flag is the one test). The one vcan0 check:
+    ``auto``, ``piezohil control --link auto``, the demo and the benchmarks use it."""
     try:
         with open("/sys/class/net/vcan0/flags") as f:
             return bool(int(f.read().strip(), 16) & 0x1)  # IFF_UP
-    except OSError:
+    except (OSError, ValueError):
         return False
 
 
@@ -94,7 +95,7 @@ def open_link(url: str, role: str = "controller", *, scales: ChannelScales | Non
         raise ValueError(f"unknown link URL {url!r} (can://, serial://, a pyserial URL, pty or auto)")
     import serial
 
-    from .serial_link import SerialLink
+    from .serial_link import serial_link
 
     target, q = _split_query(url_rest)
     q.update(kw)
@@ -106,4 +107,4 @@ def open_link(url: str, role: str = "controller", *, scales: ChannelScales | Non
     else:
         q.setdefault("timeout", 0)
         port = serial.serial_for_url(target, **q)
-    return SerialLink(port, role, node, scales=scales, url=url)
+    return serial_link(port, role, node, scales=scales, url=url)
