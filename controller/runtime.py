@@ -114,7 +114,7 @@ class Controller:
     def __init__(self, d: RuntimeDesign, link, log=None, options: Options | None = None):
         self.d, self.link, self.log = d, link, log
         self.o = options or Options()
-        if link is not None and hasattr(link, "write_timeout"):
+        if link is not None:  # every Link has write_timeout (firmware_protocol.links.base)
             # A peer that stops reading must cost the loop at most half a period, not block it:
             # what does not fit is dropped (the receiver resynchronises on the next frame).
             link.write_timeout = 0.5 * d.dt

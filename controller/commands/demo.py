@@ -41,8 +41,8 @@ def register(sub) -> None:
 def resolve_link(link: str) -> tuple[str, str]:
     """(emulator URL, kind) for the demo's ``--link``."""
     if link == "auto":
-        up = Path("/sys/class/net/vcan0/operstate")
-        if up.exists() and up.read_text().strip() in ("up", "unknown"):
+        from firmware_protocol.links import vcan0_up
+        if vcan0_up():
             return "can://socketcan/vcan0", "socketcan vcan0"
         return "pty", "pty (serial, COBS + CRC-32)"
     if link == "pty":

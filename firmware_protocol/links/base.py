@@ -162,7 +162,8 @@ class Link(ABC):
 
     def _failed(self, exc: BaseException) -> LinkClosed:
         """The :class:`LinkClosed` for an OS or python-can error of the transport (raise it ``from exc``)."""
-        return LinkClosed(f"{self.url or type(self).__name__}: {type(exc).__name__}: {exc}")
+        cause = f" ({exc.__cause__})" if exc.__cause__ is not None else ""  # python-can wraps the OSError
+        return LinkClosed(f"{self.url or type(self).__name__}: {type(exc).__name__}: {exc}{cause}")
 
     def __enter__(self) -> "Link":
         return self

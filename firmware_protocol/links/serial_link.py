@@ -41,16 +41,17 @@ class StreamLink(Link):
         return frames
 
     def _bytes(self, frames) -> bytes:
+        """The bytes of ``frames``, after a 0x00 that ends the last write's torn frame if any."""
         data = frames[0] if len(frames) == 1 else b"".join(frames)
-        if self._torn:
-            self._torn = False
-            data = b"\x00" + data
-        return data
+        return b"\x00" + data if self._torn else data
 
     def _dropped(self, data, sent: int) -> None:
-        """``data[sent:]`` did not go out: count its frames (each ends in a 0x00) as dropped."""
-        self.counters.tx_dropped += bytes(data[sent:]).count(0)
-        self._torn = sent > 0 and data[sent - 1] != 0
+        """``data[sent:]`` did not go out: count its frames (each ends in a 0x00) as dropped; the
+        peer now holds a torn frame if the write stopped inside one."""
+        lead = 1 if sent == 0 and self._torn else 0  # the closing 0x00 of the old torn frame
+        self.counters.tx_dropped += bytes(data[sent:]).count(0) - lead
+        if sent > 0:  # nothing written: the peer holds what it held before
+            self._torn = data[sent - 1] != 0
 
     def _take(self, data: bytes) -> Message | None:
         msgs = self._feed(data, time.time())
@@ -99,6 +100,8 @@ class FdStreamLink(StreamLink):
             raise self._failed(exc) from exc
         if n < len(data):
             self._write_rest(memoryview(data), n, timeout)
+        else:
+            self._torn = False
 
     def _write_rest(self, data: memoryview, sent: int, timeout: float) -> None:
         """The slow path: a full buffer. Wait for room until ``timeout`` s from now, then drop the
@@ -117,6 +120,7 @@ class FdStreamLink(StreamLink):
                     pass
         except OSError as exc:
             raise self._failed(exc) from exc
+        self._torn = False
 
 
 class PortLink(StreamLink):
@@ -188,12 +192,14 @@ class SerialPortLink(PortLink):
             n = port.write(data)
         except serial.SerialTimeoutException:
             self._dropped(data, 0)
-            self._torn = True  # pyserial does not say how much went out
+            self._torn = True  # pyserial does not say how much went out: close it off to be safe
             return
         except (serial.SerialException, OSError) as exc:
             raise self._failed(exc) from exc
         if n is not None and n < len(data):  # socket:// with timeout 0 writes what fits
             self._dropped(data, n)
+        else:
+            self._torn = False
 
 
 def serial_link(port: serial.SerialBase, role: str = "controller", node: int = 1,
