@@ -286,3 +286,20 @@ def test_receive_delays_compose_and_handshake_passes_through(pty_pair):
         assert m == Status(i)
     assert min(lat) >= 0.005
     assert rx.faults.delayed == 51 and rx.inner.faults.delayed == 51
+
+
+# ---- opening -------------------------------------------------------------------------------------
+
+def test_a_transport_that_cannot_be_opened_is_a_link_error_and_a_usage_error(cli):
+    """python-can's errors on open (unknown interface, missing device) are ``LinkError`` (an
+    ``OSError``, like pyserial's), so a command prints one line and exits 2 instead of a traceback."""
+    from firmware_protocol.links import LinkError
+
+    for url in ("can://nosuch/x", "can://slcan//dev/phnonexistent", "serial:///dev/phnonexistent"):
+        with pytest.raises(LinkError):
+            open_link(url)
+    with pytest.raises(ValueError):
+        open_link("can:///x")
+    r = cli("emulate", "aluminium-cantilever", "--link", "can://nosuch/x", "--duration", "0.1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "nosuch" in r.stderr

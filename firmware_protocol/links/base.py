@@ -21,9 +21,14 @@ from ..messages import Handshake, Message
 from ..scaling import ChannelScales
 
 
-class LinkClosed(ConnectionError):
+class LinkError(ConnectionError):
+    """A link's transport could not be opened or failed; the OS or python-can error is the
+    ``__cause__``. ``open_link`` raises it directly (an ``OSError``, as pyserial's own errors are)."""
+
+
+class LinkClosed(LinkError):
     """The transport went away or failed (link closed here, peer closed the pty, device unplugged,
-    interface down). Raised by ``send`` and ``recv``; the OS or python-can error is its ``__cause__``."""
+    interface down). What ``send`` and ``recv`` raise for every transport failure."""
 
 
 #: What ``_recv_internal`` returns when it consumed input that completed no message yet (a frame of

@@ -44,12 +44,12 @@ class CanLink(Link):
     """
 
     def __init__(self, bus: can.BusABC, role: str = "controller", node: int = 1, fd: bool = False,
-                 scales: ChannelScales | None = None, url: str = "") -> None:
+                 scales: ChannelScales | None = None, url: str = "", brs: bool = True) -> None:
         super().__init__()
         self.bus = bus
         self.role = role
         self.url = url
-        self.codec = CanCodec(role, node, fd=fd, scales=scales)
+        self.codec = CanCodec(role, node, fd=fd, brs=brs, scales=scales)
         self.counters = self.codec.counters
         self.scales = self.codec.scales
         self._bus_recv = bus.recv

@@ -14,7 +14,7 @@ from __future__ import annotations
 from urllib.parse import parse_qsl, urlencode
 
 from ..scaling import ChannelScales
-from .base import Link
+from .base import Link, LinkError
 
 PYSERIAL_SCHEMES = ("loop://", "socket://", "rfc2217://", "spy://", "alt://", "hwgrep://", "cp2110://")
 
@@ -64,7 +64,22 @@ def vcan0_up() -> bool:
 
 
 def open_link(url: str, role: str = "controller", *, scales: ChannelScales | None = None, **kw) -> Link:
-    """Open a link for ``role`` ("controller" or "amplifier"). ``kw`` override URL query values."""
+    """Open a link for ``role`` ("controller" or "amplifier"). ``kw`` override URL query values.
+    ValueError for a bad URL or value; :class:`LinkError` (an ``OSError``) if the transport cannot be
+    opened (no such device or interface, python-can's ``CanInitializationError``...)."""
+    try:
+        return _open(url, role, scales, kw)
+    except LinkError:
+        raise
+    except Exception as exc:
+        import can  # python-can is a dependency either way; imported here only when something failed
+
+        if isinstance(exc, (OSError, can.CanError)):
+            raise LinkError(f"{type(exc).__name__}: {exc}") from exc
+        raise
+
+
+def _open(url: str, role: str, scales: ChannelScales | None, kw: dict) -> Link:
     if url == "auto":
         url = "can://socketcan/vcan0" if vcan0_up() else "pty"
     if url == "pty":
@@ -84,9 +99,7 @@ def open_link(url: str, role: str = "controller", *, scales: ChannelScales | Non
         if not fd:
             q.pop("fd", None)
         bus = can.Bus(interface=interface, channel=channel, **q)
-        link = CanLink(bus, role, node, fd=fd, scales=scales, url=url)
-        link.codec.brs = brs and fd
-        return link
+        return CanLink(bus, role, node, fd=fd, brs=brs, scales=scales, url=url)
     if url.startswith("serial://"):
         url_rest = url[len("serial://"):]
     elif url.startswith(PYSERIAL_SCHEMES) or url.startswith("/"):
