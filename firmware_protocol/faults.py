@@ -38,6 +38,7 @@ own ``counters`` stay what the codec saw. Nothing here imports the controller or
 from __future__ import annotations
 
 import heapq
+from collections import deque
 import math
 import random
 import time
@@ -215,7 +216,8 @@ class FaultyLink(Link):
     looked up on the inner link."""
 
     def __init__(self, inner: Link, spec: FaultSpec | str):
-        super().__init__()
+        # not Link.__init__: ``closed`` and ``handshake`` are the inner link's (properties here)
+        self._pending: deque = deque()
         self.inner = inner
         self.spec = parse_spec(spec) if isinstance(spec, str) else spec
         self.faults = FaultCounters()

@@ -66,6 +66,7 @@ class Link(ABC):
 
     def __init__(self) -> None:
         self._pending: deque[Message] = deque()  # decoded, not yet returned (a read completed several)
+        self.closed = False  # an instance attribute: read on every poll
 
     # ------------------------------------------------------------------ transport hooks
     @abstractmethod
@@ -121,12 +122,13 @@ class Link(ABC):
         elif self.closed:
             raise LinkClosed(f"{self.url}: link is closed")
         elif timeout == 0:  # the poll of every control cycle: no clock reads
-            internal = self._recv_internal
-            m = internal(0)
-            while m is MORE:
-                m = internal(0)
-            if m is None:
+            m = self._recv_internal(0)
+            if m is None:  # nothing there: the common case, first
                 return None
+            while m is MORE:
+                m = self._recv_internal(0)
+                if m is None:
+                    return None
         else:
             m = self._recv_until(timeout)
             if m is None:
@@ -150,13 +152,29 @@ class Link(ABC):
                     return None
 
     def recv_all(self) -> list[Message]:
-        """Every complete message available now, without blocking."""
-        out = []
-        recv = self.recv
-        m = recv(0)
+        """Every complete message available now, without blocking (what ``recv(0)`` would return
+        call after call, in one call: the control loop's drain)."""
+        pending = self._pending
+        if pending:
+            out = list(pending)
+            pending.clear()
+        elif self.closed:
+            raise LinkClosed(f"{self.url}: link is closed")
+        else:
+            out = []
+        internal = self._recv_internal
+        m = internal(0)
         while m is not None:
-            out.append(m)
-            m = recv(0)
+            if m is not MORE:
+                out.append(m)
+                if pending:  # the rest of what that read completed
+                    out.extend(pending)
+                    pending.clear()
+            m = internal(0)
+        if out:
+            for m in out:
+                if type(m) is Handshake:
+                    self.handshake = m
         return out
 
     def close(self) -> None:
