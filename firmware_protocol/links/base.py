@@ -61,7 +61,7 @@ class Link(ABC):
     peer_url: str | None = None
     url: str = ""
     handshake: Handshake | None = None
-    closed: bool = False
+    closed: bool
     _write_timeout: float = 0.05
 
     def __init__(self) -> None:
