@@ -173,11 +173,26 @@ def test_pty_send_to_a_reader_that_stopped_waits_at_most_its_timeout(pty_pair, s
         tx.send(msg, timeout=0)
         n += 1
     assert tx.counters.tx_dropped > 0 and time.monotonic() - t < 5.0
-    dropped = tx.counters.tx_dropped
-    t = time.monotonic()
-    tx.send(msg, timeout=0.05)
-    assert 0.04 <= time.monotonic() - t < 1.0
-    assert tx.counters.tx_dropped > dropped
+    # The kernel moves bytes between the pty's two buffers on its own schedule, so room may appear
+    # during a wait although nobody reads: refill and retry until a timed send finds none.
+    for _ in range(20):
+        while True:
+            dropped = tx.counters.tx_dropped
+            tx.send(msg, timeout=0)
+            n += 1
+            if tx.counters.tx_dropped > dropped:
+                break
+        dropped = tx.counters.tx_dropped
+        t = time.monotonic()
+        tx.send(msg, timeout=0.05)
+        n += 1
+        took = time.monotonic() - t
+        assert took < 1.0  # never longer than its timeout (plus scheduling)
+        if tx.counters.tx_dropped > dropped:
+            assert took >= 0.04  # it waited its timeout before dropping
+            break
+    else:
+        pytest.fail("room appeared during every one of 20 timed sends")
     got = []
     end = time.monotonic() + 2.0
     while time.monotonic() < end:
