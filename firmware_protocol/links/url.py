@@ -14,9 +14,8 @@ from __future__ import annotations
 from urllib.parse import parse_qsl, urlencode
 
 from ..scaling import ChannelScales
-from .base import Link
+from .base import Link, LinkError
 
-_OURS = ("node", "fd", "brs")
 PYSERIAL_SCHEMES = ("loop://", "socket://", "rfc2217://", "spy://", "alt://", "hwgrep://", "cp2110://")
 
 
@@ -54,16 +53,33 @@ def parse_can_url(url: str) -> tuple[str, str | None, dict]:
 
 
 def vcan0_up() -> bool:
-    """True if the SocketCAN interface vcan0 exists and is administratively up."""
+    """True if the SocketCAN interface vcan0 exists and is administratively up (``IFF_UP``; a vcan's
+    ``operstate`` reads "unknown" when up, so the flag is the one test). The one vcan0 check:
+    ``auto``, ``piezohil control --link auto``, the demo and the benchmarks use it."""
     try:
         with open("/sys/class/net/vcan0/flags") as f:
             return bool(int(f.read().strip(), 16) & 0x1)  # IFF_UP
-    except OSError:
+    except (OSError, ValueError):
         return False
 
 
 def open_link(url: str, role: str = "controller", *, scales: ChannelScales | None = None, **kw) -> Link:
-    """Open a link for ``role`` ("controller" or "amplifier"). ``kw`` override URL query values."""
+    """Open a link for ``role`` ("controller" or "amplifier"). ``kw`` override URL query values.
+    ValueError for a bad URL or value; :class:`LinkError` (an ``OSError``) if the transport cannot be
+    opened (no such device or interface, python-can's ``CanInitializationError``...)."""
+    try:
+        return _open(url, role, scales, kw)
+    except LinkError:
+        raise
+    except Exception as exc:
+        import can  # python-can is a dependency either way; imported here only when something failed
+
+        if isinstance(exc, (OSError, can.CanError)):
+            raise LinkError(f"{type(exc).__name__}: {exc}") from exc
+        raise
+
+
+def _open(url: str, role: str, scales: ChannelScales | None, kw: dict) -> Link:
     if url == "auto":
         url = "can://socketcan/vcan0" if vcan0_up() else "pty"
     if url == "pty":
@@ -83,9 +99,7 @@ def open_link(url: str, role: str = "controller", *, scales: ChannelScales | Non
         if not fd:
             q.pop("fd", None)
         bus = can.Bus(interface=interface, channel=channel, **q)
-        link = CanLink(bus, role, node, fd=fd, scales=scales, url=url)
-        link.codec.brs = brs and fd
-        return link
+        return CanLink(bus, role, node, fd=fd, brs=brs, scales=scales, url=url)
     if url.startswith("serial://"):
         url_rest = url[len("serial://"):]
     elif url.startswith(PYSERIAL_SCHEMES) or url.startswith("/"):
@@ -94,7 +108,7 @@ def open_link(url: str, role: str = "controller", *, scales: ChannelScales | Non
         raise ValueError(f"unknown link URL {url!r} (can://, serial://, a pyserial URL, pty or auto)")
     import serial
 
-    from .serial_link import SerialLink
+    from .serial_link import serial_link
 
     target, q = _split_query(url_rest)
     q.update(kw)
@@ -106,4 +120,4 @@ def open_link(url: str, role: str = "controller", *, scales: ChannelScales | Non
     else:
         q.setdefault("timeout", 0)
         port = serial.serial_for_url(target, **q)
-    return SerialLink(port, role, node, scales=scales, url=url)
+    return serial_link(port, role, node, scales=scales, url=url)
