@@ -44,7 +44,15 @@ class Counters:
         return (self.bad_crc + self.bad_cobs + self.oversize + self.truncated + self.unknown_id
                 + self.bad_field + self.own_dropped + self.other_node)
 
+    @property
+    def frames_bad(self) -> int:
+        """Frames dropped as damaged or malformed: what STATUS ``rx_bad`` reports and the COMM
+        fault counts. Not own echoes (a multicast sender hears itself) nor other nodes' frames."""
+        return (self.bad_crc + self.bad_cobs + self.oversize + self.truncated + self.unknown_id
+                + self.bad_field)
+
     def as_dict(self) -> dict[str, int]:
         d = asdict(self)
         d["frames_dropped"] = self.frames_dropped
+        d["frames_bad"] = self.frames_bad
         return d

@@ -64,33 +64,56 @@ SAMPLE_TIME = struct.Struct("<HBBI")
 MAX_CHANNELS = 255  # first < n <= 255, so first never equals 0xFF (the time part)
 
 
+#: SETPOINT header (version 2): seq u16, session u16, first channel u8, total channels u8
+SETPOINT_HEADER = struct.Struct("<HHBB")
+SETPOINT_HEADER_LEN = SETPOINT_HEADER.size  # 6
+
+
 def channels_per_frame(payload_len: int) -> int:
-    """int16 channels one frame of ``payload_len`` bytes holds (2 classic, 30 FD)."""
+    """int16 SAMPLE channels one frame of ``payload_len`` bytes holds (2 classic, 30 FD)."""
     return (payload_len - SET_HEADER_LEN) // 2
+
+
+def setpoint_channels_per_frame(payload_len: int) -> int:
+    """int16 SETPOINT channels one frame of ``payload_len`` bytes holds (1 classic, 29 FD): the
+    setpoint header also carries the session."""
+    return (payload_len - SETPOINT_HEADER_LEN) // 2
 
 
 Q15 = 32767  #: int16 full scale; -32768 is never sent (saturation is symmetric)
 
-# ---- STATUS: two 8-byte pages ------------------------------------------------------------------
-#: page 0: page u8 (=0), seq u8, version u8, state u8, faults u32
+# ---- STATUS: three 8-byte pages ----------------------------------------------------------------
+#: page 0: page u8 (=0), seq u8, version u8, state u8, faults u32. Byte 2 is the version in every
+#: protocol version (the negotiation rule), so a peer of any version can read it.
 STATUS_P0 = struct.Struct("<BBBBI")
 #: page 1: page u8 (=1), seq u8, rx_ok u16, rx_bad u16, rejected u16
 STATUS_P1 = struct.Struct("<BBHHH")
+#: page 2: page u8 (=2), seq u8, session u16, ack_seq u16, reserved u16 (0)
+STATUS_P2 = struct.Struct("<BBHHH")
+STATUS_PAGES = 3
 
 # ---- COMMAND: one 8-byte frame -----------------------------------------------------------------
-#: code u8, node u8, amplitude i16, frequency u16, duration u16
+#: excitation commands (codes 16..31): code u8, node u8, amplitude i16, frequency u16, duration u16
 COMMAND = struct.Struct("<BBhHH")
+#: state commands (codes 1..15): code u8, node u8 (0), session u16, key u16, reserved u16 (0)
+COMMAND_STATE = struct.Struct("<BBHHH")
+FIRST_EXCITATION_CODE = 16
+#: ``Command.key`` that CLEAR_FAULT must carry to release an ESTOP latch (the deliberate step)
+ESTOP_RELEASE_KEY = 0x5AFE
 COMMAND_AMPLITUDE_FS = 10.0  #: N at int16 +-32767
 COMMAND_FREQUENCY_LSB = 0.1  #: Hz per count
 COMMAND_DURATION_LSB = 1e-3  #: s per count
 
 # ---- HANDSHAKE: 8-byte pages -------------------------------------------------------------------
 HS_PAGE_HEADER = 0x00
+HS_PAGE_LINK = 0x01  #: version 2: session, watchdog and heartbeat periods
 HS_PAGE_OUTPUT = 0x40  #: + output index (0..63)
 HS_PAGE_INPUT = 0x80  #: + input index (0..63)
 HS_MAX_CHANNELS = 64
 #: header: page u8 (=0), seq u8, version u8, node_id u8, n_out u8, n_in u8, rate u16 Hz
 HS_HEADER = struct.Struct("<BBBBBBH")
+#: link: page u8 (=1), seq u8, session u16, watchdog_ms u16, heartbeat_ms u16
+HS_LINK = struct.Struct("<BBHHH")
 #: output: page u8, seq u8, limit u16 (fraction of full scale, /65535), full scale f32 V
 HS_OUTPUT = struct.Struct("<BBHf")
 #: input: page u8, seq u8, kind u8, reserved u8 (0), full scale f32 (SI)

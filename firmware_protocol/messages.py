@@ -10,8 +10,9 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-#: Bumped on any incompatible change of a frame layout, ID or scaling.
-PROTOCOL_VERSION = 1
+#: Bumped on any incompatible change of a frame layout, ID or scaling. Version 2 added sessions
+#: (SETPOINT header, state commands, STATUS page 2, HANDSHAKE link page) and the watchdog period.
+PROTOCOL_VERSION = 2
 
 
 class State(enum.IntEnum):
@@ -26,18 +27,38 @@ class State(enum.IntEnum):
 class Fault(enum.IntFlag):
     """Fault bits in ``Status.faults`` (u32). Unassigned bits are reserved, sent as 0, kept on decode."""
 
-    OVERVOLTAGE = 1 << 0  #: a setpoint exceeded an output's voltage limit (clamped)
+    OVERVOLTAGE = 1 << 0  #: warning: a setpoint beyond an output's limit was rejected (not applied, not clamped)
     OVERCURRENT = 1 << 1
     OVERTEMP = 1 << 2
-    WATCHDOG = 1 << 3  #: no valid setpoint or heartbeat within the watchdog time
-    COMM = 1 << 4  #: link errors (bad frames) above the device's threshold
+    WATCHDOG = 1 << 3  #: no accepted setpoint within the watchdog period while ARMED
+    COMM = 1 << 4  #: COMM_BAD_FRAMES or more bad frames within COMM_WINDOW s while ARMED
     ESTOP = 1 << 5  #: emergency stop received or pressed
     SENSOR = 1 << 6  #: an input is out of range or disconnected
-    PROTOCOL = 1 << 7  #: peer protocol version differs
+    PROTOCOL = 1 << 7  #: a STATUS_CTRL of another protocol version was received
+
+
+#: Fault bits that only warn: they do not change the state (the others come with FAULT or ESTOP).
+WARNING_FAULTS = int(Fault.OVERVOLTAGE)
+#: COMM fault threshold: this many bad frames (``Counters.frames_bad``) within COMM_WINDOW s.
+COMM_BAD_FRAMES = 20
+COMM_WINDOW = 0.1  #: s
+
+
+def fault_names(bits: int) -> list[str]:
+    """Names of the set fault bits, lowest first; reserved bits as ``BIT<n>``."""
+    out = []
+    for i in range(32):
+        if bits >> i & 1:
+            try:
+                out.append(Fault(1 << i).name)
+            except ValueError:
+                out.append(f"BIT{i}")
+    return out
 
 
 class CommandCode(enum.IntEnum):
-    """``Command.code``. 1-15 state changes, 16-31 emulator excitation triggers."""
+    """``Command.code``. 1-15 state commands (they carry ``session`` and ``key``), 16-31 emulator
+    excitation triggers (they carry ``node``, ``amplitude``, ``frequency``, ``duration``)."""
 
     ARM = 1
     DISARM = 2
@@ -65,7 +86,12 @@ class Status:
     seq: u8 heartbeat counter (modulo 256). version: sender's PROTOCOL_VERSION.
     state: :class:`State`. faults: :class:`Fault` bits (u32).
     rx_ok / rx_bad / rejected: the sender's counts (modulo 65536) of messages received and accepted,
-    frames received and dropped as bad, and valid messages it refused (e.g. setpoints while not armed).
+    frames received and dropped as damaged or malformed (not own echoes, not other nodes' frames),
+    and valid messages it refused (e.g. setpoints while not armed).
+    session: u16, the amplifier's current session (amplifier), the session the controller works in
+    (controller; 0 before it has one). ack_seq: u16, seq of the last accepted SETPOINT (amplifier)
+    or of the last SAMPLE received (controller).
+    A Status of another ``version`` is decoded from page 0 alone (see README, negotiation).
     """
 
     seq: int = 0
@@ -75,6 +101,8 @@ class Status:
     rx_bad: int = 0
     rejected: int = 0
     version: int = PROTOCOL_VERSION
+    session: int = 0
+    ack_seq: int = 0
     rx_time: float | None = field(default=None, compare=False)
 
 
@@ -84,7 +112,10 @@ class Command:
 
     code: :class:`CommandCode`. node: beam node (1-based) for excitation commands, 0 when unused.
     amplitude: force in N (full scale ``COMMAND_AMPLITUDE_FS``). frequency: Hz (0..6553.5, 0.1 Hz steps).
-    duration: s (0..65.535, 1 ms steps; 0 means until STOP_EXCITATION).
+    duration: s (0..65.535, 1 ms steps; 0 means until STOP_EXCITATION). These three travel only
+    with excitation codes (16..31).
+    session (u16) and key (u16) travel only with state codes (1..15): ARM and CLEAR_FAULT need the
+    amplifier's current session; CLEAR_FAULT of an ESTOP latch needs ``key = ESTOP_RELEASE_KEY``.
     """
 
     code: CommandCode
@@ -92,6 +123,8 @@ class Command:
     amplitude: float = 0.0
     frequency: float = 0.0
     duration: float = 0.0
+    session: int = 0
+    key: int = 0
     rx_time: float | None = field(default=None, compare=False)
 
 
@@ -100,11 +133,13 @@ class Setpoint:
     """Output voltages, controller -> amplifier.
 
     seq: u16 (modulo 65536). voltages: V per output channel (1..255 channels), each scaled to int16 of
-    the output's full scale (from the handshake), saturating at +-full scale.
+    the output's full scale (from the handshake), saturating at +-full scale. session: u16, the
+    amplifier session it belongs to (from the handshake / STATUS_AMP); 0 is never valid.
     """
 
     seq: int
     voltages: tuple[float, ...]
+    session: int = 0
     rx_time: float | None = field(default=None, compare=False)
 
 
@@ -154,6 +189,9 @@ class Handshake:
     node_id: the amplifier's CAN node (0..15). rate_hz: sample rate in Hz (integer, u16).
     outputs / inputs: up to 64 each. Full scales travel as float32, so use float32-exact values
     (e.g. 200.0, 1e-3 is not exact and arrives as 0.0010000000474974513).
+    session: u16, the amplifier's current session (1..65535). watchdog_ms: the output watchdog
+    period, ms (1..65535). heartbeat_ms: the amplifier's STATUS_AMP period, ms.
+    A handshake of another ``version`` is decoded from its header page alone: no channels.
     """
 
     outputs: tuple[OutputChannel, ...]
@@ -162,6 +200,9 @@ class Handshake:
     node_id: int = 1
     seq: int = 0
     version: int = PROTOCOL_VERSION
+    session: int = 0
+    watchdog_ms: int = 0
+    heartbeat_ms: int = 0
     rx_time: float | None = field(default=None, compare=False)
 
 

@@ -11,13 +11,14 @@ from typing import Callable
 
 from . import layout as L
 from .counters import Counters
-from .messages import (Command, CommandCode, Handshake, InputChannel, InputKind, Message,
+from .messages import (PROTOCOL_VERSION, Command, CommandCode, Handshake, InputChannel, InputKind, Message,
                        OutputChannel, Sample, Setpoint, State, Status)
 from .reassembly import PageAssembler, SetAssembler
 from .scaling import ChannelScales, encode_q15, round_sat, round_sat_u
 
 # Header + k int16 channels, precompiled per k (k <= 30 for a 64-byte frame).
 _SET = [struct.Struct("<HBB" + "h" * k) for k in range(L.channels_per_frame(L.FD_LEN) + 1)]
+_SP = [struct.Struct("<HHBB" + "h" * k) for k in range(L.setpoint_channels_per_frame(L.FD_LEN) + 1)]
 _I16 = [struct.Struct("<" + "h" * k) for k in range(L.channels_per_frame(L.FD_LEN) + 1)]
 _F32 = struct.Struct("<f")
 
@@ -63,6 +64,7 @@ class PayloadEncoder:
         self.node = node
         self.scales = scales
         self.cpp = L.channels_per_frame(max_len)
+        self.sp_cpp = L.setpoint_channels_per_frame(max_len)
         sends = L.SENDS[role]
         self._ids = {f: L.can_id(f, node) for f in L.Function}
         self._allowed: dict[type, Callable[[Message], list[tuple[int, bytes]]]] = {}
@@ -94,7 +96,16 @@ class PayloadEncoder:
         return [(fid, _SET[min(cpp, n - f)].pack(seq, f, n, *raw[f:f + cpp])) for f in range(0, n, cpp)]
 
     def _setpoint(self, m: Setpoint) -> list[tuple[int, bytes]]:
-        return self._channels(self._ids[L.Function.SETPOINT], m.seq, m.voltages, self.scales.out_gain)
+        fid = self._ids[L.Function.SETPOINT]
+        n = len(m.voltages)
+        if not 1 <= n <= L.MAX_CHANNELS:
+            raise ValueError(f"1..{L.MAX_CHANNELS} channels per set, got {n}")
+        raw = encode_q15(m.voltages, self.scales.out_gain)
+        seq, ses = m.seq & 0xFFFF, m.session & 0xFFFF
+        cpp = self.sp_cpp
+        if n <= cpp:
+            return [(fid, _SP[n].pack(seq, ses, 0, n, *raw))]
+        return [(fid, _SP[min(cpp, n - f)].pack(seq, ses, f, n, *raw[f:f + cpp])) for f in range(0, n, cpp)]
 
     def _sample(self, m: Sample) -> list[tuple[int, bytes]]:
         fid = self._ids[L.Function.SAMPLE]
@@ -107,11 +118,15 @@ class PayloadEncoder:
         return [
             (self._status_id, L.STATUS_P0.pack(0, seq, m.version & 0xFF, int(m.state), m.faults & 0xFFFFFFFF)),
             (self._status_id, L.STATUS_P1.pack(1, seq, m.rx_ok & 0xFFFF, m.rx_bad & 0xFFFF, m.rejected & 0xFFFF)),
+            (self._status_id, L.STATUS_P2.pack(2, seq, m.session & 0xFFFF, m.ack_seq & 0xFFFF, 0)),
         ]
 
     def _command(self, m: Command) -> list[tuple[int, bytes]]:
         if not 0 <= m.node <= 255:
             raise ValueError(f"command node must be 0..255, got {m.node}")
+        if int(m.code) < L.FIRST_EXCITATION_CODE:
+            return [(self._ids[L.Function.COMMAND], L.COMMAND_STATE.pack(
+                int(m.code), m.node, m.session & 0xFFFF, m.key & 0xFFFF, 0))]
         return [(self._ids[L.Function.COMMAND], L.COMMAND.pack(
             int(m.code), m.node,
             round_sat(m.amplitude * _AMP_GAIN, L.Q15),
@@ -127,7 +142,10 @@ class PayloadEncoder:
         fid = self._ids[L.Function.HANDSHAKE]
         seq = m.seq & 0xFF
         parts = [(fid, L.HS_HEADER.pack(L.HS_PAGE_HEADER, seq, m.version & 0xFF, m.node_id, n_out, n_in,
-                                        max(0, min(0xFFFF, int(m.rate_hz)))))]
+                                        max(0, min(0xFFFF, int(m.rate_hz))))),
+                 (fid, L.HS_LINK.pack(L.HS_PAGE_LINK, seq, m.session & 0xFFFF,
+                                      max(0, min(0xFFFF, int(m.watchdog_ms))),
+                                      max(0, min(0xFFFF, int(m.heartbeat_ms)))))]
         out_fs, in_fs = [], []
         for i, ch in enumerate(m.outputs):
             if not _valid_fs(ch.full_scale):
@@ -208,22 +226,32 @@ class PayloadDecoder:
         return seq, first, n, _I16[k].unpack_from(data, 4)
 
     def _setpoint(self, data, t):
-        part = self._set_part(data, self._sp)
-        if part is None:
+        size = len(data)
+        if size < L.SETPOINT_HEADER_LEN + 2:
+            self.c.truncated += 1
             return None
-        seq, first, n, values = part
+        seq, ses, first, n = L.SETPOINT_HEADER.unpack_from(data)
+        if first >= n:
+            self.c.bad_field += 1
+            return None
+        k = (size - L.SETPOINT_HEADER_LEN) >> 1
+        if k > n - first:
+            k = n - first
+        values = _I16[k].unpack_from(data, L.SETPOINT_HEADER_LEN)
         asm = self._sp
-        if first == 0 and len(values) == n:  # the whole set in one frame: no reassembly state
+        if first == 0 and k == n:  # the whole set in one frame: no reassembly state
             if asm.seq != -1:
                 asm.discard()
             raw = values
-        elif asm.add_channels(seq, first, n, values):
-            seq, raw, _ = asm.take()
+        # the session joins the seq as the reassembly key: parts of two sessions never mix
+        elif asm.add_channels(seq | ses << 16, first, n, values):
+            key, raw, _ = asm.take()
+            seq = key & 0xFFFF
         else:
             return None
         self.c.messages_received += 1
         step = self.scales.out_step
-        return Setpoint(seq, tuple([r * s for r, s in zip(raw, step)]), t)
+        return Setpoint(seq, tuple([r * s for r, s in zip(raw, step)]), ses, t)
 
     def _sample(self, data, t):
         asm = self._sa
@@ -260,33 +288,42 @@ class PayloadDecoder:
             if st is None:
                 self.c.bad_field += 1
                 return None
+            if version != PROTOCOL_VERSION:
+                # Negotiation: page 0 has this layout in every version; report it alone.
+                self._st.reset()
+                self.c.messages_received += 1
+                return Status(seq, st, faults, version=version, rx_time=t)
             fields = (version, st, faults)
-        elif page == 1:
-            _, seq, ok, bad, rej = L.STATUS_P1.unpack_from(data)
-            fields = (ok, bad, rej)
+        elif page == 1 or page == 2:
+            _, seq, a, b, c = L.STATUS_P1.unpack_from(data)
+            fields = (a, b, c)
         else:
             self.c.bad_field += 1
             return None
         pages = self._st.add(seq, page, fields)
-        if len(pages) < 2:
+        if len(pages) < L.STATUS_PAGES:
             return None
         self._st.reset()
-        (version, st, faults), (ok, bad, rej) = pages[0], pages[1]
+        (version, st, faults), (ok, bad, rej), (ses, ack, _) = pages[0], pages[1], pages[2]
         self.c.messages_received += 1
-        return Status(seq, st, faults, ok, bad, rej, version, t)
+        return Status(seq, st, faults, ok, bad, rej, version, ses, ack, t)
 
     def _command(self, data, t):
         if len(data) < 8:
             self.c.truncated += 1
             return None
-        code, node, amp, freq, dur = L.COMMAND.unpack_from(data)
+        code = data[0]
         cc = _CODES.get(code)
         if cc is None:
             self.c.bad_field += 1
             return None
         self.c.messages_received += 1
+        if code < L.FIRST_EXCITATION_CODE:
+            _, node, ses, key, _ = L.COMMAND_STATE.unpack_from(data)
+            return Command(cc, node, session=ses, key=key, rx_time=t)
+        _, node, amp, freq, dur = L.COMMAND.unpack_from(data)
         return Command(cc, node, amp * _AMP_STEP, freq * L.COMMAND_FREQUENCY_LSB,
-                       dur * L.COMMAND_DURATION_LSB, t)
+                       dur * L.COMMAND_DURATION_LSB, rx_time=t)
 
     def _handshake(self, data, t):
         if len(data) < 8:
@@ -298,7 +335,18 @@ class PayloadDecoder:
             if n_out > L.HS_MAX_CHANNELS or n_in > L.HS_MAX_CHANNELS or node_id > L.MAX_NODE:
                 self.c.bad_field += 1
                 return None
+            if version != PROTOCOL_VERSION:
+                # Negotiation: the header has this layout in every version; report it alone
+                # (no channels, scales untouched) so the controller can refuse it by name.
+                self._hs.reset()
+                self.c.messages_received += 1
+                return Handshake((), (), rate, node_id, seq, version, rx_time=t)
             fields = (version, node_id, n_out, n_in, rate)
+        elif page == L.HS_PAGE_LINK:
+            fields = L.HS_LINK.unpack_from(data)[2:]
+            if fields[0] == 0 or fields[1] == 0:  # session 0 is never valid; a watchdog is mandatory
+                self.c.bad_field += 1
+                return None
         elif L.HS_PAGE_OUTPUT <= page < L.HS_PAGE_INPUT:
             _, _, limit, fs = L.HS_OUTPUT.unpack_from(data)
             if not _valid_fs(fs):
@@ -319,8 +367,11 @@ class PayloadDecoder:
         head = pages.get(L.HS_PAGE_HEADER)
         if head is None:
             return None
+        link = pages.get(L.HS_PAGE_LINK)
+        if link is None:
+            return None
         version, node_id, n_out, n_in, rate = head
-        if len(pages) < 1 + n_out + n_in:
+        if len(pages) < 2 + n_out + n_in:
             return None
         try:
             outs = tuple(pages[L.HS_PAGE_OUTPUT + i][0] for i in range(n_out))
@@ -330,4 +381,5 @@ class PayloadDecoder:
         self._hs.reset()
         self.scales.set([o.full_scale for o in outs], [i.full_scale for i in ins])
         self.c.messages_received += 1
-        return Handshake(outs, ins, rate, node_id, seq, version, t)
+        session, watchdog_ms, heartbeat_ms = link
+        return Handshake(outs, ins, rate, node_id, seq, version, session, watchdog_ms, heartbeat_ms, t)
