@@ -190,7 +190,8 @@ class Handshake:
     outputs / inputs: up to 64 each. Full scales travel as float32, so use float32-exact values
     (e.g. 200.0, 1e-3 is not exact and arrives as 0.0010000000474974513).
     session: u16, the amplifier's current session (1..65535). watchdog_ms: the output watchdog
-    period, ms (1..65535). heartbeat_ms: the amplifier's STATUS_AMP period, ms.
+    period, ms (1..65535). heartbeat_ms: the amplifier's STATUS_AMP period, ms. (The defaults
+    are for tests; an amplifier states its own.)
     A handshake of another ``version`` is decoded from its header page alone: no channels.
     """
 
@@ -200,9 +201,9 @@ class Handshake:
     node_id: int = 1
     seq: int = 0
     version: int = PROTOCOL_VERSION
-    session: int = 0
-    watchdog_ms: int = 0
-    heartbeat_ms: int = 0
+    session: int = 1
+    watchdog_ms: int = 200
+    heartbeat_ms: int = 20
     rx_time: float | None = field(default=None, compare=False)
 
 

@@ -62,7 +62,7 @@ def serve(args) -> int:
                 link.send(Sample(m.seq, (time.monotonic_ns() - t0) // 1000, readings))
             elif type(m) is Status:
                 status_seq += 1
-                link.send(Status(status_seq, state, 0, ok & 0xFFFF, link.counters.frames_dropped & 0xFFFF))
+                link.send(Status(status_seq, state, 0, ok & 0xFFFF, link.counters.frames_bad & 0xFFFF, session=hs.session))
             elif type(m) is Command:
                 if m.code is CommandCode.ARM:
                     state = State.ARMED
@@ -73,7 +73,7 @@ def serve(args) -> int:
                 elif m.code is CommandCode.REQUEST_HANDSHAKE:
                     link.send(hs)
                 status_seq += 1
-                link.send(Status(status_seq, state, 0, ok & 0xFFFF))
+                link.send(Status(status_seq, state, 0, ok & 0xFFFF, session=hs.session))
     finally:
         print(json.dumps({"counters": link.counters.as_dict()}), flush=True)
         link.close()
@@ -101,7 +101,7 @@ def client(args) -> int:
     n_out = len(hs.outputs)
     lsb_out = hs.outputs[0].full_scale / 32767
     lsb_in = hs.inputs[0].full_scale / 32767
-    link.send(Command(CommandCode.ARM))
+    link.send(Command(CommandCode.ARM, session=hs.session))
     state = None
     t_end = time.monotonic() + 1.0
     while time.monotonic() < t_end and state is None:
@@ -114,7 +114,7 @@ def client(args) -> int:
     for seq in range(args.count):
         volts = tuple(((seq * 7 + 13 * j) % 301 - 150) * 1.0 for j in range(n_out))
         t_send = time.perf_counter()
-        link.send(Setpoint(seq, volts))
+        link.send(Setpoint(seq, volts, hs.session))
         t_stop = t_send + args.timeout
         while True:
             left = t_stop - time.perf_counter()

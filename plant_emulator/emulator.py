@@ -33,10 +33,13 @@ from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
 from .realtime import sleep_until
 from .rig import EmulatorConfig, Rig
-from .safety import ARMED, Safety
+from .safety import ARMED, FAULT_COMM, FAULT_PROTOCOL, Safety
+from .wire import describe as describe_amplifier
 from .sensors import SensorBank
 
-HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard
+HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard (README: 20 Hz)
+COMM_WINDOW = 0.1  #: s, = firmware_protocol.messages.COMM_WINDOW
+COMM_BAD_FRAMES = 20  #: = firmware_protocol.messages.COMM_BAD_FRAMES
 MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
 HIST_BINS = 20000  #: 1 us bins of the lateness and compute histograms (last = overflow)
 
@@ -72,13 +75,16 @@ class Stats:
     unknown_commands: int = 0
     heartbeats: int = 0
     handshakes: int = 0
+    controller_heartbeats: int = 0
+    protocol_mismatches: int = 0
 
 
 class Emulator:
     """The device: built from a rig, fed with :meth:`command` and :attr:`safety`, read with
     :meth:`readings`, advanced with :meth:`step` (or :meth:`skip` when the loop ran late)."""
 
-    def __init__(self, rig: Rig, options: Options | None = None, config: EmulatorConfig | None = None):
+    def __init__(self, rig: Rig, options: Options | None = None, config: EmulatorConfig | None = None,
+                 session: int | None = None):
         self.rig = rig
         self.options = opt = options or Options()
         self.config = cfg = config or rig.emulator_config
@@ -91,21 +97,19 @@ class Emulator:
         self.sensors = SensorBank(self.truth, seed=cfg.seed)
         self.stepper = truthmod.Stepper(self.truth, self.dt, C=self.sensors.C)
         self.m = self.truth.Bv.shape[1]
-        from .beam import build as build_beam
-
-        design = build_beam(rig.beam)
-        cap = rig.limits.voltage
-        self.clamp = [min(float(v), cap) if cap > 0 else float(v) for v in design.voltage_limits]
-        fs = cfg.output_full_scale
-        self.output_full_scale = [_f32(fs if fs > 0 else 1.25 * c) for c in self.clamp]
-        for c, f in zip(self.clamp, self.output_full_scale):
-            if f <= c:
-                raise ValueError(f"output_full_scale {f} V must exceed the clamp {c} V "
-                                 "(beyond-limit setpoints must be representable to be rejected)")
+        # One description of the amplifier for the handshake, the rig's DBC and the design file.
+        self.spec = describe_amplifier(rig, self.rate, cfg)
+        self.clamp = list(self.spec.clamp)
+        self.output_full_scale = list(self.spec.output_full_scale)
         slew = cfg.slew_rate if cfg.slew_rate >= 0 else rig.limits.slew_rate
         self.amplifier = Amplifier(self.clamp, self.dt, slew_rate=slew, bandwidth=cfg.bandwidth)
         lsb = [f / 32767.0 for f in self.output_full_scale]
-        self.safety = Safety(self.clamp, rig.link.watchdog, cfg.stale or rig.link.watchdog, tolerance=lsb)
+        # The watchdog runs on the whole milliseconds the handshake announces.
+        wd = self.spec.watchdog_ms * 1e-3
+        self.safety = Safety(self.clamp, wd, cfg.stale or wd, tolerance=lsb, session=session)
+        self.comm_window_steps = max(1, round(COMM_WINDOW * self.rate))
+        self._comm_start = 0  # step index and bad-frame count at the start of the COMM window
+        self._comm_bad = 0
         self.excitation = exmod.Excitation(self.truth.n_nodes, self.dt)
         if opt.schedule:
             src = exmod.from_rig(rig.excitation, rig.excitation_node, self.dt)
@@ -129,28 +133,32 @@ class Emulator:
         return self.sensors.adc.convert(self.stepper.outputs)
 
     def command(self, code: int, node: int = 0, amplitude: float = 0.0, frequency: float = 0.0,
-                duration: float = 0.0) -> bool:
-        """Act on a command (protocol ``CommandCode`` values); False if refused or unknown."""
+                duration: float = 0.0, session: int | None = None, key: int = 0) -> bool:
+        """Act on a command (a protocol ``CommandCode``); False if refused or unknown. ``session``
+        and ``key`` come with state commands from the wire; None means a local (trusted) call."""
+        from firmware_protocol.messages import CommandCode as C
+
         s = self.safety
         now = self.t
-        if code == 1:
-            return s.arm(now)
-        if code == 2:
+        if code == C.ARM:
+            return s.arm(now, session)
+        if code == C.DISARM:
             s.disarm()
-        elif code == 3:
+        elif code == C.ESTOP:
             s.estop()
-        elif code == 4:
-            s.clear_fault()
-        elif code in (16, 17, 19, 20):  # IMPULSE, SINE, CHIRP, RANDOM
+        elif code == C.CLEAR_FAULT:
+            if not s.clear_fault(session, key):
+                return False
+        elif code in (C.IMPULSE, C.SINE, C.CHIRP, C.RANDOM):
             node = node or self.rig.excitation_node
             if not 1 <= node <= self.truth.n_nodes:
                 self.stats.unknown_commands += 1
                 return False
-            if code == 16:
+            if code == C.IMPULSE:
                 src = exmod.Impulse(node, amplitude, now, duration if duration > 0 else self.rig.excitation.duration)
-            elif code == 17:
+            elif code == C.SINE:
                 src = exmod.Sine(node, amplitude, now, duration if duration > 0 else math.inf, frequency)
-            elif code == 19:
+            elif code == C.CHIRP:
                 if duration <= 0 or frequency <= 0:
                     self.stats.unknown_commands += 1
                     return False
@@ -162,7 +170,7 @@ class Emulator:
                 src = exmod.Random(node, amplitude, now, duration if duration > 0 else math.inf, frequency,
                                    self.dt, self.config.seed + self.excitation.started)
             self.excitation.add(src)
-        elif code == 18:  # STOP_EXCITATION
+        elif code == C.STOP_EXCITATION:
             self.excitation.stop()
         else:
             self.stats.unknown_commands += 1
@@ -170,6 +178,51 @@ class Emulator:
         if not s.armed:
             self.amplifier.zero()
         return True
+
+    # ------------------------------------------------------------------ the wire (protocol v2)
+    def handle(self, m, wall: float) -> str | None:
+        """One received message; what to send back: "status" (a command was acted on, or
+        refused), "handshake" (REQUEST_HANDSHAKE) or None."""
+        from firmware_protocol.messages import PROTOCOL_VERSION, Command, CommandCode, Setpoint, Status
+
+        tm = type(m)
+        if tm is Setpoint:
+            age = wall - m.rx_time if m.rx_time is not None else 0.0
+            self.safety.setpoint(m.seq, m.voltages, age, m.session)
+            return None
+        if tm is Command:
+            if m.code is CommandCode.REQUEST_HANDSHAKE:
+                return "handshake"
+            self.command(m.code, m.node, m.amplitude, m.frequency, m.duration, m.session, m.key)
+            return "status"
+        if tm is Status:  # the controller's heartbeat: version negotiation
+            self.stats.controller_heartbeats += 1
+            if m.version != PROTOCOL_VERSION:
+                self.stats.protocol_mismatches += 1
+                if not self.safety.faults & FAULT_PROTOCOL:
+                    self.safety.fault(FAULT_PROTOCOL)
+                    return "status"
+        return None
+
+    def watch_link(self, counters) -> None:
+        """COMM fault: COMM_BAD_FRAMES bad frames within one COMM_WINDOW (fixed, back-to-back
+        windows of the device clock) while ARMED. Call once per step."""
+        k = self.k
+        if k - self._comm_start >= self.comm_window_steps:
+            self._comm_start = k
+            self._comm_bad = counters.frames_bad
+        elif self.safety.state == ARMED and counters.frames_bad - self._comm_bad >= COMM_BAD_FRAMES:
+            self.safety.fault(FAULT_COMM)
+
+    def status(self, seq: int, counters):
+        """STATUS_AMP: state, faults, session; rx_bad counts damaged frames only (``frames_bad``:
+        not this node's own echoes on a multicast bus, not other nodes' frames)."""
+        from firmware_protocol.messages import Status
+
+        s = self.safety
+        return Status(seq & 0xFF, s.state, s.faults, self.stats.messages & 0xFFFF, counters.frames_bad & 0xFFFF,
+                      (s.rejected_total + sum(s.commands_refused.values())) & 0xFFFF,
+                      session=s.session, ack_seq=s.last_seq or 0)
 
     def step(self) -> None:
         """Advance one step from the current state: safety, amplifier, excitation, plant."""
@@ -213,13 +266,8 @@ class Emulator:
         self.k += steps
 
     def handshake(self):
-        from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
-
-        kinds = {"strain": InputKind.STRAIN, "displacement": InputKind.DISPLACEMENT}
-        return Handshake(
-            tuple(OutputChannel(f, c) for f, c in zip(self.output_full_scale, self.clamp)),
-            tuple(InputChannel(kinds[s.kind], _f32(s.full_scale)) for s in self.sensors.sensors),
-            rate_hz=int(self.rate), node_id=self.rig.link.node_id, seq=self.stats.handshakes & 0xFF)
+        """The handshake: the rig's amplifier (:func:`plant_emulator.wire.describe`) in the current session."""
+        return self.spec.handshake(self.safety.session, self.stats.handshakes)
 
     def summary(self) -> dict:
         st = self.stats
@@ -240,6 +288,8 @@ class Emulator:
             "messages_received": st.messages,
             "unknown_commands": st.unknown_commands,
             "heartbeats": st.heartbeats,
+            "controller_heartbeats": st.controller_heartbeats,
+            "protocol_mismatches": st.protocol_mismatches,
         }
 
 
@@ -259,7 +309,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
     """Serve ``link`` in real time until ``duration`` [s] of device time or ``stop()``; returns
     why it ended ("duration", "stopped", "link_closed"). Outputs end at 0 V and disarmed."""
     from firmware_protocol.links import LinkClosed
-    from firmware_protocol.messages import Command, Sample, Setpoint, Status
+    from firmware_protocol.messages import Sample, Status
 
     # A real amplifier drops frames the peer does not read; it never blocks its loop on them.
     link.write_timeout = 0.0
@@ -277,15 +327,14 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
     hb_seq = 0
     reason = "duration"
     send, recv_all = link.send, link.recv_all
+    counters = link.counters
     mono, wall = time.monotonic_ns, time.time
 
     def status() -> Status:
         nonlocal hb_seq
         hb_seq = (hb_seq + 1) & 0xFF
         st.heartbeats += 1
-        return Status(hb_seq, safety.state, safety.faults, st.messages & 0xFFFF,
-                      link.counters.frames_dropped & 0xFFFF,
-                      (safety.rejected_total + sum(safety.commands_refused.values())) & 0xFFFF)
+        return emu.status(hb_seq, counters)
 
     gc.collect()
     gc.freeze()  # the set-up's objects never need scanning again: shorter collections
@@ -320,20 +369,15 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
                 answer = False
                 for m in msgs:
                     st.messages += 1
-                    tm = type(m)
-                    if tm is Setpoint:
-                        age = w - m.rx_time if m.rx_time is not None else 0.0
-                        safety.setpoint(m.seq, m.voltages, age)
-                    elif tm is Command:
-                        code = int(m.code)
-                        if code == 5:  # REQUEST_HANDSHAKE
-                            send(emu.handshake())
-                            st.handshakes += 1
-                        else:
-                            emu.command(code, m.node, m.amplitude, m.frequency, m.duration)
-                            answer = True
+                    what = emu.handle(m, w)  # protocol handling (Emulator.handle)
+                    if what == "handshake":
+                        send(emu.handshake())
+                        st.handshakes += 1
+                    elif what == "status":
+                        answer = True
                 if answer:
                     send(status())
+            emu.watch_link(counters)  # COMM fault (Emulator.watch_link)
             # 3. the device advances
             emu.step()
             # 4. heartbeat

@@ -130,7 +130,7 @@ def test_serial_url_forms_and_our_query_keys():
             assert ctl.recv(1.0) == Status(9)
         with open_link(amp.peer_url + "?node=4", role="controller") as other:
             amp.send(Status(10))
-            assert other.recv(0.2) is None and other.counters.other_node == 2
+            assert other.recv(0.2) is None and other.counters.other_node == 3  # v2: 3 status pages
 
 
 def test_can_url_passes_bus_kwargs_and_fd():

@@ -28,10 +28,12 @@ def feed(rx, frames):
 
 def test_setpoint_split_over_classic_frames_delivered_only_when_complete():
     tx, rx = pair("can", "controller", out_fs=[100.0] * 5)
-    frames = tx.encode(Setpoint(3, (1.0, 2.0, 3.0, 4.0, 5.0)))
-    assert len(frames) == 3 and all(f.dlc == 8 and not f.is_extended_id for f in frames)
-    assert feed(rx, frames[:2]) == []
-    (m,) = feed(rx, frames[2:])
+    frames = tx.encode(Setpoint(3, (1.0, 2.0, 3.0, 4.0, 5.0), session=7))
+    # protocol v2: the 6-byte setpoint header (seq, session, first, n) leaves one channel a classic frame
+    assert len(frames) == 5 and all(f.dlc == 8 and not f.is_extended_id for f in frames)
+    assert feed(rx, frames[:4]) == []
+    (m,) = feed(rx, frames[4:])
+    assert m.session == 7
     assert m.seq == 3 and m.voltages == pytest.approx((1, 2, 3, 4, 5), abs=100 / 32767)
 
 
@@ -85,8 +87,9 @@ def test_status_pages_must_share_a_sequence_number():
     tx, rx = pair("can", "amplifier")
     a = tx.encode(Status(1, State.ARMED))
     b = tx.encode(Status(2, State.FAULT, faults=8))
-    assert feed(rx, [a[0], b[1]]) == []
-    (m,) = feed(rx, [b[0]])
+    assert feed(rx, [a[0], b[1], a[2]]) == []
+    assert feed(rx, [b[0], b[1]]) == []  # protocol v2: three pages, the third carries the session
+    (m,) = feed(rx, [b[2]])
     assert m.seq == 2 and m.state is State.FAULT and m.faults == 8
 
 
@@ -94,7 +97,7 @@ def test_handshake_with_a_missing_page_is_not_delivered():
     tx, rx = pair("can", "amplifier")
     hs = Handshake((OutputChannel(200.0, 150.0),) * 3, (InputChannel(InputKind.STRAIN, 0.5),) * 2, 5000, 1, 7)
     frames = tx.encode(hs)
-    assert len(frames) == 6
+    assert len(frames) == 7  # header, link page (protocol v2), 3 outputs, 2 inputs
     assert feed(rx, frames[:3] + frames[4:]) == []
     assert rx.scales.output_fs == ()  # nothing applied from an incomplete handshake
     (m,) = feed(rx, frames[3:4])
@@ -110,7 +113,7 @@ def test_role_filter_node_filter_and_unknown_ids():
     assert ctrl.counters.own_dropped == 1
     for f in other.encode(Status(1)):
         assert ctrl.decode(f) is None
-    assert ctrl.counters.other_node == 2
+    assert ctrl.counters.other_node == 3  # protocol v2: a Status is three frames
     assert ctrl.decode(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=bytes(8))) is None
     assert ctrl.decode(can.Message(arbitration_id=0x31, is_extended_id=True, data=bytes(8))) is None
     assert ctrl.decode(can.Message(arbitration_id=0x31, is_extended_id=False, is_remote_frame=True)) is None

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol import layout as L
-from firmware_protocol.messages import (Command, CommandCode, Handshake, InputChannel, InputKind,
+from firmware_protocol.messages import (PROTOCOL_VERSION, Command, CommandCode, Handshake, InputChannel, InputKind,
                                         OutputChannel, Sample, Setpoint, State, Status)
 from firmware_protocol.payload import float32
 
@@ -79,13 +79,26 @@ def test_nan_voltage_encodes_as_zero():
 @given(kind=kinds, role=st.sampled_from(["controller", "amplifier"]), seq=st.integers(0, 1000),
        state=st.sampled_from(list(State)), faults=st.integers(0, 2**32 - 1),
        ok=st.integers(0, 2**20), bad=st.integers(0, 2**20), rej=st.integers(0, 2**20),
-       version=st.integers(0, 255))
-def test_status_roundtrip(kind, role, seq, state, faults, ok, bad, rej, version):
+       session=st.integers(0, 2**20), ack=st.integers(0, 2**20))
+def test_status_roundtrip(kind, role, seq, state, faults, ok, bad, rej, session, ack):
     tx, rx = pair(kind, role)
-    (m,) = transfer(kind, tx, rx, Status(seq, state, faults, ok, bad, rej, version))
+    (m,) = transfer(kind, tx, rx, Status(seq, state, faults, ok, bad, rej, PROTOCOL_VERSION, session, ack))
     # counters and sequence numbers are modular by design
-    assert m == Status(seq % 256, state, faults, ok % 65536, bad % 65536, rej % 65536, version)
+    assert m == Status(seq % 256, state, faults, ok % 65536, bad % 65536, rej % 65536, PROTOCOL_VERSION,
+                       session % 65536, ack % 65536)
     assert isinstance(m.state, State)
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(kind=kinds, role=st.sampled_from(["controller", "amplifier"]), state=st.sampled_from(list(State)),
+       faults=st.integers(0, 2**32 - 1), version=st.integers(0, 255).filter(lambda v: v != PROTOCOL_VERSION))
+def test_status_of_another_version_is_reported_from_page_0(kind, role, state, faults, version):
+    """Negotiation (protocol v2): page 0 keeps its layout in every version, so a Status of any other
+    version is delivered from page 0 alone, version, state and faults intact, counters zero."""
+    tx, rx = pair(kind, role)
+    got = transfer(kind, tx, rx, Status(5, state, faults, 1, 2, 3, version, 9, 9))
+    assert len(got) == 1  # pages 1 and 2 wait, incomplete, for a page 0 of our version
+    assert got[0] == Status(5, state, faults, version=version)
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -94,8 +107,12 @@ def test_status_roundtrip(kind, role, seq, state, faults, ok, bad, rej, version)
        dur=st.one_of(st.floats(0, 65.535), finite))
 def test_command_roundtrip(kind, code, node, amp, freq, dur):
     tx, rx = pair(kind, "controller")
-    (m,) = transfer(kind, tx, rx, Command(code, node, amp, freq, dur))
+    (m,) = transfer(kind, tx, rx, Command(code, node, amp, freq, dur, session=node * 7, key=node * 11))
     assert m.code is code and m.node == node
+    if code < L.FIRST_EXCITATION_CODE:  # protocol v2: state commands carry session and key instead
+        assert (m.session, m.key, m.amplitude, m.frequency, m.duration) == (node * 7, node * 11, 0, 0, 0)
+        return
+    assert (m.session, m.key) == (0, 0)
     check_scaled(m.amplitude, amp, L.COMMAND_AMPLITUDE_FS)
     for got, sent, lsb, top in ((m.frequency, freq, 0.1, 6553.5), (m.duration, dur, 1e-3, 65.535)):
         if 0 <= sent <= top:
@@ -117,7 +134,8 @@ def handshakes(draw):
         outs.append(OutputChannel(fs, draw(st.floats(0, fs))))
     ins = [InputChannel(draw(st.sampled_from(list(InputKind))), draw(f32_scales)) for _ in range(n_in)]
     return Handshake(tuple(outs), tuple(ins), draw(st.integers(0, 65535)), draw(st.integers(0, 15)),
-                     draw(st.integers(0, 255)), draw(st.integers(0, 255)))
+                     draw(st.integers(0, 255)), PROTOCOL_VERSION, draw(st.integers(1, 65535)),
+                     draw(st.integers(1, 65535)), draw(st.integers(0, 65535)))
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -126,6 +144,7 @@ def test_handshake_roundtrip_and_sets_scales(kind, hs):
     tx, rx = pair(kind, "amplifier")
     (m,) = transfer(kind, tx, rx, hs)
     assert (m.rate_hz, m.node_id, m.seq, m.version) == (hs.rate_hz, hs.node_id, hs.seq, hs.version)
+    assert (m.session, m.watchdog_ms, m.heartbeat_ms) == (hs.session, hs.watchdog_ms, hs.heartbeat_ms)
     assert [i for i in m.inputs] == list(hs.inputs)
     assert len(m.outputs) == len(hs.outputs)
     for g, s in zip(m.outputs, hs.outputs):
