@@ -19,8 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_protocol.links import LinkClosed
-from firmware_protocol.messages import (Command, CommandCode, Handshake, Sample, Setpoint, State,
-                                        Status)
+from firmware_protocol.layout import ESTOP_RELEASE_KEY
+from firmware_protocol.messages import (PROTOCOL_VERSION, Command, CommandCode, Handshake, Sample, Setpoint,
+                                        State, Status, fault_names)
+from firmware_protocol.payload import float32
 
 from plant_emulator.realtime import sleep_until
 
@@ -31,8 +33,18 @@ from .timing import Histogram
 FAULTS = ("link_loss", "link_closed", "amplifier_fault", "law_error", "not_armed", "handshake", "saturated")
 
 
+#: STATUS_CTRL period [s] (README: 10 Hz, and at least 4 per amplifier watchdog period).
+HEARTBEAT_PERIOD = 0.1
+#: The amplifier's watchdog must span at least this many loop periods.
+MIN_WATCHDOG_PERIODS = 5
+
+
 class ControlError(RuntimeError):
     """A refusal before or during start-up (handshake mismatch, arming refused)."""
+
+
+class AmplifierFaulted(ControlError):
+    """The amplifier is in FAULT or ESTOP (or ARMED by someone else) before we start."""
 
 
 @dataclass
@@ -85,13 +97,23 @@ def clamp(v, limit) -> tuple[list[float], bool]:
 
 
 def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[str]:
-    """Problems with an amplifier's handshake for design ``d`` (empty when it matches)."""
+    """Problems with an amplifier's handshake for design ``d`` (empty when it matches). The rules
+    (firmware_protocol/README.md, "The controller's acceptance rules"): the protocol version ours;
+    as many outputs as actuators, each limit at least the clamp less one LSB of its full scale
+    (else the amplifier rejects the largest setpoints) and at most ``tol`` above it (else the rig's
+    [limits] do not describe this amplifier); as many inputs as sensors, kinds equal, full scales
+    equal to the rig's as float32 (the wire's); the rate equal; a watchdog of at least
+    ``MIN_WATCHDOG_PERIODS`` loop periods."""
+    if hs.version != PROTOCOL_VERSION:
+        return [f"the amplifier speaks protocol version {hs.version}, this controller version "
+                f"{PROTOCOL_VERSION}: update the amplifier's firmware or piezohil so both speak one version"]
     out = []
     if len(hs.outputs) != d.n_outputs:
         out.append(f"amplifier has {len(hs.outputs)} output(s), the rig {d.n_outputs} actuator(s)")
     else:
         for j, (o, c) in enumerate(zip(hs.outputs, d.clamp)):
-            if abs(o.limit - c) > tol * c:
+            lsb = o.full_scale / 32767.0
+            if o.limit < c - lsb or o.limit > c * (1 + tol):
                 out.append(f"output {j + 1}: amplifier limit {o.limit:.4g} V, rig clamp {c:.4g} V "
                            "(set [limits] voltage to the amplifier's range)")
     kinds = {"strain": 1, "displacement": 2}
@@ -101,11 +123,24 @@ def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[
         for i, (ch, k, fs) in enumerate(zip(hs.inputs, d.meta["sensor_kinds"], d.meta["sensor_full_scale"])):
             if int(ch.kind) != kinds[k]:
                 out.append(f"input {i + 1}: amplifier reports kind {int(ch.kind)}, the rig a {k} sensor")
-            elif abs(ch.full_scale - fs) > 1e-6 * fs:
-                out.append(f"input {i + 1}: full scale {ch.full_scale:.6g}, the rig {fs:.6g}")
-    if abs(hs.rate_hz - d.meta["rate_hz"]) > 0.5:
+            elif ch.full_scale != float32(fs):
+                out.append(f"input {i + 1}: full scale {ch.full_scale:.9g}, the rig {fs:.9g}")
+    if hs.rate_hz != d.meta["rate_hz"]:
         out.append(f"amplifier samples at {hs.rate_hz} Hz, the design is for {d.meta['rate_hz']:g} Hz")
+    if hs.watchdog_ms * 1e-3 < MIN_WATCHDOG_PERIODS * d.dt:
+        out.append(f"the amplifier's watchdog ({hs.watchdog_ms} ms) is shorter than {MIN_WATCHDOG_PERIODS} "
+                   f"loop periods ({MIN_WATCHDOG_PERIODS * d.dt * 1e3:g} ms)")
     return out
+
+
+def fault_advice(state: State, faults: int, url: str) -> str:
+    """One line for an amplifier found in FAULT or ESTOP: what it says and how to clear it."""
+    names = ", ".join(fault_names(faults)) or "no fault bits"
+    if state == State.ESTOP:
+        return (f"amplifier is in ESTOP ({names}): find out why it was stopped, then release the latch "
+                f"deliberately with `piezohil amp clear --estop --link {url}` and run control again")
+    return (f"amplifier is in {state.name} ({names}): clear it with `piezohil amp clear --link {url}` "
+            "(see `piezohil amp status`), then run control again")
 
 
 class Controller:
@@ -125,6 +160,11 @@ class Controller:
         self.k_last: int | None = None  # unwrapped index of the last sample used
         self.amp_state: State | None = None
         self.amp_faults = 0
+        self.amp_session = 0  # the amplifier's session as its STATUS_AMP reports it
+        self.session = 0  # ours: from the handshake; setpoints and ARM carry it
+        self.heartbeat_period = HEARTBEAT_PERIOD
+        self._hb_next = 0
+        self._hb_seq = 0
         self.reason = ""
         self._seq = 0
         self._zero = np.zeros(m)
@@ -140,35 +180,98 @@ class Controller:
 
     # ------------------------------------------------------------------ start-up
     def connect(self, timeout: float = 3.0) -> Handshake:
-        """Ask for the handshake until it comes; refuse an amplifier that does not match."""
+        """Speak first (STATUS_CTRL), ask for the handshake until it comes, refuse an amplifier
+        that does not match (version first), take its session, and learn its state: one in FAULT
+        or ESTOP, or already ARMED, is refused with :class:`AmplifierFaulted` saying what to do."""
         link = self.link
         end = time.monotonic() + timeout
         nxt = 0.0
-        while link.handshake is None:
+        before = link.handshake  # only a handshake that came after we asked counts
+        while link.handshake is None or link.handshake is before:
             now = time.monotonic()
             if now > end:
                 self.reason = "handshake"
                 raise ControlError(f"no handshake from the amplifier within {timeout:g} s on {link.url}")
             if now >= nxt:
+                self.heartbeat(force=True)
                 link.send(Command(CommandCode.REQUEST_HANDSHAKE))
                 nxt = now + 0.2
             self._absorb(link.recv(0.02))
-        problems = check_handshake(self.d, link.handshake)
+        hs = link.handshake
+        problems = check_handshake(self.d, hs)
         if problems:
             self.reason = "handshake"
             raise ControlError("amplifier does not match the rig: " + "; ".join(problems))
-        return link.handshake
+        self.session = hs.session
+        self.heartbeat_period = min(HEARTBEAT_PERIOD, hs.watchdog_ms * 1e-3 / 4)
+        # Its state: the first STATUS_AMP after we spoke (it answers commands and heartbeats at its rate).
+        end = time.monotonic() + max(0.5, 3 * hs.heartbeat_ms * 1e-3)
+        self.amp_state = None
+        while self.amp_state is None and time.monotonic() < end:
+            self.heartbeat()
+            self._absorb(link.recv(0.02))
+        if self.amp_session:
+            self.session = self.amp_session  # newer than the handshake's if it changed since
+        if self.amp_state in (State.FAULT, State.ESTOP):
+            self.reason = "amplifier_fault"
+            raise AmplifierFaulted(fault_advice(self.amp_state, self.amp_faults, link.url))
+        if self.amp_state == State.ARMED:
+            self.reason = "not_armed"
+            raise AmplifierFaulted(f"amplifier is already ARMED (session {self.amp_session}): another controller "
+                                   f"is driving it; stop that one, or `piezohil amp disarm --link {link.url}`")
+        return hs
 
     def arm(self, timeout: float = 1.0) -> None:
-        """ARM the amplifier and wait for it to report ARMED."""
+        """ARM the amplifier in our session and wait for it to report ARMED."""
         end = time.monotonic() + timeout
-        self.link.send(Setpoint(self._next_seq(), tuple(self._zero)))
-        self.link.send(Command(CommandCode.ARM))
+        self.link.send(Setpoint(self._next_seq(), tuple(self._zero), self.session))
+        self.link.send(Command(CommandCode.ARM, session=self.session))
         while self.amp_state != State.ARMED:
             if time.monotonic() > end:
                 self.reason = "not_armed"
-                raise ControlError(f"amplifier did not arm (state {self.amp_state!r}, faults {self.amp_faults:#x})")
+                if self.amp_state in (State.FAULT, State.ESTOP):
+                    msg = fault_advice(self.amp_state, self.amp_faults, self.link.url)
+                else:
+                    msg = (f"amplifier did not arm within {timeout:g} s (state "
+                           f"{self.amp_state.name if self.amp_state is not None else 'unknown'}, faults "
+                           f"{', '.join(fault_names(self.amp_faults)) or 'none'}, its session "
+                           f"{self.amp_session}, ours {self.session})")
+                self.stats.faults.append(msg)
+                raise ControlError(msg)
+            self.heartbeat()
             self._absorb(self.link.recv(0.02))
+
+    def heartbeat(self, now_ns: int | None = None, force: bool = False) -> None:
+        """Send STATUS_CTRL when it is due (every ``heartbeat_period`` s): our state, counters and
+        session. It carries the protocol version (the amplifier faults PROTOCOL on another); it
+        does not feed the amplifier's watchdog (only accepted setpoints do)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        if not force and now < self._hb_next:
+            return
+        self._hb_next = now + round(self.heartbeat_period * 1e9)
+        self._hb_seq = (self._hb_seq + 1) & 0xFF
+        c = self.link.counters
+        running = self.amp_state == State.ARMED and self.k_last is not None
+        try:
+            self.link.send(Status(self._hb_seq, State.ARMED if running else State.IDLE, 0,
+                                  c.messages_received & 0xFFFF, c.frames_bad & 0xFFFF, 0,
+                                  session=self.session, ack_seq=(self.k_last or 0) & 0xFFFF))
+        except AttributeError:  # counters without frames_bad (a foreign link): send zeros
+            self.link.send(Status(self._hb_seq, State.IDLE, 0, session=self.session))
+
+    def clear_fault(self, estop: bool = False, timeout: float = 1.0) -> State | None:
+        """CLEAR_FAULT in the amplifier's current session (with the ESTOP release key when
+        ``estop``: the deliberate step); the state it reports after, None if it did not answer."""
+        session = self.amp_session or self.session
+        self.link.send(Command(CommandCode.CLEAR_FAULT, session=session, key=ESTOP_RELEASE_KEY if estop else 0))
+        end = time.monotonic() + timeout
+        self.amp_state = None
+        while self.amp_state is None and time.monotonic() < end:
+            self.heartbeat()
+            self._absorb(self.link.recv(0.02))
+        if self.amp_session:
+            self.session = self.amp_session
+        return self.amp_state
 
     def command(self, code: CommandCode, **kw) -> None:
         self.link.send(Command(code, **kw))
@@ -185,6 +288,7 @@ class Controller:
         if t is Status:
             self.amp_state = m.state
             self.amp_faults = m.faults
+            self.amp_session = m.session
         return None
 
     def _unwrap(self, seq: int) -> int:
@@ -344,7 +448,8 @@ class Controller:
                     else:
                         clamped_run = 0
                     st.compute.add_ns(mono() - t_upd)
-                    link.send(Setpoint(self._next_seq(), tuple(vc)))
+                    link.send(Setpoint(self._next_seq(), tuple(vc), self.session))
+                    self.heartbeat(t_upd)  # proto: STATUS_CTRL when due (one comparison otherwise)
                     self.v_held = vc
                     st.setpoints += 1
                     for a, b in zip(v, vc):
@@ -383,8 +488,8 @@ class Controller:
         """0 V, then DISARM, a few times over (frames may be lost); never raises."""
         for _ in range(3):
             try:
-                self.link.send(Setpoint(self._next_seq(), tuple(self._zero)))
-                self.link.send(Command(CommandCode.DISARM))
+                self.link.send(Setpoint(self._next_seq(), tuple(self._zero), self.session))
+                self.link.send(Command(CommandCode.DISARM, session=self.session))
             except Exception:  # the link may be gone: the amplifier's watchdog takes over
                 return
         self.v_held = [0.0] * self.d.n_outputs

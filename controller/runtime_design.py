@@ -193,6 +193,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
                        "duration": rig.excitation.duration},
     }
+    meta["amplifier"] = _amplifier(rig, rate)  # proto: what its handshake must say (DBC, checks)
     d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
 
     # Interval: among whole-step intervals whose loop on the whole design plant has no growing
@@ -277,3 +278,14 @@ def _mpv(rig: Rig) -> np.ndarray:
     from plant_emulator.beam import build as build_beam
 
     return build_beam(rig.beam).moment_per_volt.astype(float)
+
+
+def _amplifier(rig, rate: float) -> dict | None:
+    """The amplifier the rig describes at the loop rate (plant_emulator.wire), for the design file;
+    None when the wire cannot carry it (a fractional rate): the emulator refuses such a rig anyway."""
+    from plant_emulator.wire import describe
+
+    try:
+        return describe(rig, rate).as_dict()
+    except ValueError:
+        return None

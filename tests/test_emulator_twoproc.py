@@ -55,6 +55,11 @@ class Emu:
         self.link.send(msg)
         self.sent += 1
 
+    @property
+    def session(self) -> int:
+        """The amplifier's current session (protocol v2): its newest Status, else the handshake."""
+        return self.status.session if self.status is not None else self.handshake.session
+
     def pump(self, seconds: float, until=None):
         """Receive for up to ``seconds``, keeping the newest Status and every Sample."""
         end = time.monotonic() + seconds
@@ -84,6 +89,8 @@ class Emu:
 
     def command(self, code, **kw) -> Status:
         """Send a command; the first Status that counts it as received (rx_ok) answers it."""
+        if code < 16:  # state commands carry the session (protocol v2)
+            kw.setdefault("session", self.session)
         self.send(Command(code, **kw))
         return self.wait(Status, 2.0, lambda m: m.rx_ok == self.sent & 0xFFFF)
 
@@ -95,7 +102,7 @@ class Emu:
             if type(m) is Sample:
                 self.samples.append(m)
                 self.seq = (self.seq + 1) & 0xFFFF
-                self.send(Setpoint(self.seq, tuple(volts)))
+                self.send(Setpoint(self.seq, tuple(volts), self.session))
             elif type(m) is Status:
                 self.status = m
 
@@ -166,8 +173,8 @@ def test_arming_watchdog_and_rejections(damped_rig):
         emu.stream([100.0], 0.1)
         # Beyond the clamp (representable: full scale is 1.25 x clamp), then out of sequence, then stale seq.
         assert emu.status.state is State.ARMED
-        emu.send(Setpoint(emu.seq + 1, (5000.0,)))
-        emu.send(Setpoint(emu.seq, (50.0,)))
+        emu.send(Setpoint(emu.seq + 1, (5000.0,), emu.session))
+        emu.send(Setpoint(emu.seq, (50.0,), emu.session))
         emu.stream([100.0], 0.05)
         assert emu.status.state is State.ARMED
         # Silence: the watchdog trips within its time and reports the fault.
@@ -204,10 +211,13 @@ def test_estop_latches_until_cleared(damped_rig):
         sec = truthmod.build(r).beam.sections[0]
         at_2000 = abs(sec.neutral_axis * sec.moment_per_volt * 2000.0 / sec.rigidity)
         assert max(abs(s.readings[0]) for s in emu.samples[-50:]) < 1e-2 * at_2000
-        assert emu.command(CommandCode.CLEAR_FAULT).state is State.IDLE
+        # protocol v2: the latch needs the deliberate step, CLEAR_FAULT with the release key
+        assert emu.command(CommandCode.CLEAR_FAULT).state is State.ESTOP
+        assert emu.command(CommandCode.CLEAR_FAULT, key=0x5AFE).state is State.IDLE
         assert emu.command(CommandCode.ARM).state is State.ARMED
     finally:
         summary = emu.finish()
+    assert summary["command_refusals"]["CLEAR_FAULT:estop_key"] == 1
     assert summary["estops"] == 1 and summary["setpoints_rejected"]["not_armed"] > 0
 
 
@@ -276,7 +286,7 @@ while hs is None and time.monotonic() < end:
     m = link.recv(0.1)
     hs = m if type(m) is Handshake else None
 link.send(Status(1))
-link.send(Command(CommandCode.ARM))
+link.send(Command(CommandCode.ARM, session=hs.session))
 end = time.monotonic() + 1.0
 while time.monotonic() < end:
     m = link.recv(0.05)
@@ -285,7 +295,7 @@ while time.monotonic() < end:
     elif type(m) is Sample:
         n += 1
         seq = (seq + 1) & 0xFFFF
-        link.send(Setpoint(seq, (50.0,)))
+        link.send(Setpoint(seq, (50.0,), hs.session))
 armed = st is not None and st.state.name == "ARMED"
 link.send(Command(CommandCode.DISARM))
 link.close()

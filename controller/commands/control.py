@@ -64,6 +64,15 @@ def stability_problem(d) -> str | None:
     return None
 
 
+def _refused(msg: str, as_json: bool, reason: str) -> int:
+    """The amplifier is in FAULT/ESTOP (or ARMED by another controller): say so and how to clear
+    it, exit 3 (a fault, not a usage error)."""
+    if as_json:
+        print(json.dumps({"reason": reason, "fault": True, "faults": [msg], "cycles": 0}, indent=2))
+    print(f"piezohil control: {msg}", file=sys.stderr)
+    return 3
+
+
 def run(args) -> int:
     from controller import runtime
     from controller.cli import UsageError
@@ -109,12 +118,18 @@ def run(args) -> int:
                                                            spin=max(0.0, args.spin_us) * 1e-6))
     stopping: list[int] = []
     old = {s: signal.signal(s, lambda n, f: stopping.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
+    refused = None
     try:
         try:
             ctl.connect()
+        except runtime.AmplifierFaulted as exc:
+            # No 0 V / DISARM here: the amplifier is already at 0 V, or another controller drives it.
+            refused = str(exc)
         except runtime.ControlError as exc:
             ctl.safe_stop()
             raise UsageError(str(exc)) from None
+        if refused:
+            return _refused(refused, args.json, ctl.reason)
         on_start = None
         if args.impulse:
             ex = d.meta["excitation"]
