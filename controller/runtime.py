@@ -222,10 +222,13 @@ class Controller:
         return hs
 
     def arm(self, timeout: float = 1.0) -> None:
-        """ARM the amplifier in our session and wait for it to report ARMED."""
+        """ARM the amplifier in its current session (as its newest STATUS_AMP reports it: every
+        way out of ARMED starts a new one) and wait for it to report ARMED. If a newer session
+        shows up meanwhile (our last DISARM was still on its way), ARM again in that one."""
         end = time.monotonic() + timeout
-        self.link.send(Setpoint(self._next_seq(), tuple(self._zero), self.session))
-        self.link.send(Command(CommandCode.ARM, session=self.session))
+        for m in self.link.recv_all():
+            self._absorb(m)
+        tried = None
         while self.amp_state != State.ARMED:
             if time.monotonic() > end:
                 self.reason = "not_armed"
@@ -238,6 +241,12 @@ class Controller:
                            f"{self.amp_session}, ours {self.session})")
                 self.stats.faults.append(msg)
                 raise ControlError(msg)
+            if self.amp_session and self.amp_session != self.session:
+                self.session = self.amp_session
+            if self.session != tried:
+                tried = self.session
+                self.link.send(Setpoint(self._next_seq(), tuple(self._zero), self.session))
+                self.link.send(Command(CommandCode.ARM, session=self.session))
             self.heartbeat()
             self._absorb(self.link.recv(0.02))
 
