@@ -22,6 +22,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("design", "controller.commands.design"),
     ("control", "controller.commands.control"),
     ("demo", "controller.commands.demo"),
+    ("amp", "controller.commands.amp"),
     ("dbc", "controller.commands.dbc"),
 ]
 

@@ -1,7 +1,9 @@
 """CAN codec: messages <-> python-can ``Message`` frames (11-bit IDs, classic CAN or CAN FD).
 
-Classic frames are always 8 bytes (unused bytes 0). FD frames carry up to 30 channels and are padded
-with zeros to the next valid FD length. Both decode with the same rules, so an FD bus may mix them.
+Classic frames are always 8 bytes (unused bytes 0). FD frames carry up to 30 channels (29 for a
+SETPOINT) and are padded with zeros to a valid FD length: every frame of one message to the same
+length, the padded length of its longest frame, so a DBC states the length the wire carries. Both
+decode with the same rules, so an FD bus may mix them.
 """
 from __future__ import annotations
 
@@ -40,12 +42,13 @@ class CanCodec:
     def encode(self, msg: Message) -> list[can.Message]:
         """The frames of ``msg`` in send order."""
         out = []
-        for cid, payload in self.encoder.encode(msg):
+        parts = self.encoder.encode(msg)
+        if self.fd:
+            size = L.fd_padded_len(max(len(p) for _, p in parts))
+        else:
+            size = L.CLASSIC_LEN
+        for cid, payload in parts:
             n = len(payload)
-            if self.fd:
-                size = L.fd_padded_len(n)
-            else:
-                size = L.CLASSIC_LEN
             if size != n:
                 payload = payload + _ZEROS[:size - n]
             out.append(can.Message(arbitration_id=cid, is_extended_id=False, data=payload,
