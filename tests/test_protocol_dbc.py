@@ -18,8 +18,8 @@ HS = Handshake(tuple(OutputChannel(float32(fs), lim) for fs, lim in [(200.0, 150
 
 
 def decode_all(db, frames):
-    """cantools' per-frame signal dicts (FD frames may be shorter than the 64-byte layout)."""
-    return [db.decode_message(f.arbitration_id, bytes(f.data), decode_choices=False, allow_truncated=True)
+    """cantools' per-frame signal dicts: a plain decode (protocol v2: the DBC lengths are the wire's)."""
+    return [db.decode_message(f.arbitration_id, bytes(f.data), decode_choices=False)
             for f in frames]
 
 
@@ -49,6 +49,9 @@ def test_cantools_decodes_every_message_like_we_do(fd):
     head = d[0]
     assert (head["version"], head["node_id"], head["n_outputs"], head["n_inputs"], head["rate"], head["seq"]) == \
         (hs.version, 3, 36, 40, 5000, 9)
+    link = d[1]  # protocol v2: the link page
+    assert (link["page"], link["session"], link["watchdog_ms"], link["heartbeat_ms"]) == \
+        (1, hs.session, hs.watchdog_ms, hs.heartbeat_ms)
     m = merged(d)
     for i, o in enumerate(hs.outputs):
         assert m[f"out{i}_full_scale"] == o.full_scale
@@ -57,10 +60,12 @@ def test_cantools_decodes_every_message_like_we_do(fd):
         assert m[f"in{i}_kind"] == int(ch.kind) and m[f"in{i}_full_scale"] == ch.full_scale
 
     for _ in range(30):
-        sp = Setpoint(rng.randrange(65536), tuple(rng.uniform(-220, 220) for _ in range(rng.randint(1, 36))))
+        sp = Setpoint(rng.randrange(65536), tuple(rng.uniform(-220, 220) for _ in range(rng.randint(1, 36))),
+                      rng.randrange(65536))
         frames, got = ours(ctl, amp, sp)
         d = decode_all(db, frames)
-        assert all(x["seq"] == got.seq and x["n_channels"] == len(got.voltages) for x in d)
+        assert all(x["seq"] == got.seq and x["session"] == got.session and x["n_channels"] == len(got.voltages)
+                   for x in d)
         m = merged(d)
         assert [m[f"V{i}"] for i in range(len(got.voltages))] == pytest.approx(got.voltages, rel=1e-12, abs=1e-12)
 
@@ -72,21 +77,26 @@ def test_cantools_decodes_every_message_like_we_do(fd):
         assert [m[f"R{i}"] for i in range(len(got.readings))] == pytest.approx(got.readings, rel=1e-12, abs=1e-15)
 
         cmd = Command(rng.choice(list(CommandCode)), rng.randrange(256), rng.uniform(-12, 12),
-                      rng.uniform(0, 7000), rng.uniform(0, 70))
+                      rng.uniform(0, 7000), rng.uniform(0, 70), rng.randrange(65536), rng.randrange(65536))
         frames, got = ours(ctl, amp, cmd)
         (x,) = decode_all(db, frames)
         assert x["code"] == int(got.code) and x["node"] == got.node
-        assert (x["amplitude"], x["frequency"], x["duration"]) == pytest.approx(
-            (got.amplitude, got.frequency, got.duration), rel=1e-12)
+        if got.code < 16:  # protocol v2: state commands carry session and key (multiplexed on code)
+            assert (x["session"], x["key"]) == (got.session, got.key) and "amplitude" not in x
+        else:
+            assert (x["amplitude"], x["frequency"], x["duration"]) == pytest.approx(
+                (got.amplitude, got.frequency, got.duration), rel=1e-12)
 
         for tx, rx, name in ((ctl, amp, "STATUS_CTRL"), (amp, ctl, "STATUS_AMP")):
             st = Status(rng.randrange(256), rng.choice(list(State)), rng.randrange(2**32),
-                        rng.randrange(65536), rng.randrange(65536), rng.randrange(65536))
+                        rng.randrange(65536), rng.randrange(65536), rng.randrange(65536),
+                        session=rng.randrange(65536), ack_seq=rng.randrange(65536))
             frames, got = ours(tx, rx, st)
             assert {db.get_message_by_frame_id(f.arbitration_id).name for f in frames} == {name}
             m = merged(decode_all(db, frames))
-            assert (m["seq"], m["version"], m["state"], m["faults"], m["rx_ok"], m["rx_bad"], m["rejected"]) == \
-                (got.seq, got.version, int(got.state), got.faults, got.rx_ok, got.rx_bad, got.rejected)
+            assert (m["seq"], m["version"], m["state"], m["faults"], m["rx_ok"], m["rx_bad"], m["rejected"],
+                    m["session"], m["ack_seq"]) == (got.seq, got.version, int(got.state), got.faults, got.rx_ok,
+                                                    got.rx_bad, got.rejected, got.session, got.ack_seq)
 
 
 def test_piezohil_dbc_subcommand(capsys):
@@ -96,7 +106,8 @@ def test_piezohil_dbc_subcommand(capsys):
     assert args.func(args) == 0
     db = cantools.database.load_string(capsys.readouterr().out, database_format="dbc")
     sp = db.get_message_by_name("SETPOINT")
-    assert sp.is_fd and sp.length == 64 and {s.name for s in sp.signals} >= {"V0", "V1", "V2", "V3"}
+    # the real frame length: 6-byte header + 4 channels = 14, padded to FD's 16 (was a fixed 64)
+    assert sp.is_fd and sp.length == 16 and {s.name for s in sp.signals} >= {"V0", "V1", "V2", "V3"}
     args = build_parser("dbc").parse_args(["dbc"])
     assert args.func(args) == 0
     db = cantools.database.load_string(capsys.readouterr().out, database_format="dbc")
