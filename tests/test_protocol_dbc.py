@@ -17,9 +17,10 @@ HS = Handshake(tuple(OutputChannel(float32(fs), lim) for fs, lim in [(200.0, 150
                rate_hz=5000, node_id=3, seq=9)
 
 
-def decode_all(db, frames):
-    """cantools' per-frame signal dicts: a plain decode (protocol v2: the DBC lengths are the wire's)."""
-    return [db.decode_message(f.arbitration_id, bytes(f.data), decode_choices=False)
+def decode_all(db, frames, strict=True):
+    """cantools' per-frame signal dicts: a plain decode (protocol v2: the DBC lengths are the wire's);
+    ``strict=False`` for sets of fewer channels than the handshake declares (shorter FD frames)."""
+    return [db.decode_message(f.arbitration_id, bytes(f.data), decode_choices=False, allow_truncated=not strict)
             for f in frames]
 
 
@@ -60,19 +61,19 @@ def test_cantools_decodes_every_message_like_we_do(fd):
         assert m[f"in{i}_kind"] == int(ch.kind) and m[f"in{i}_full_scale"] == ch.full_scale
 
     for _ in range(30):
-        sp = Setpoint(rng.randrange(65536), tuple(rng.uniform(-220, 220) for _ in range(rng.randint(1, 36))),
+        sp = Setpoint(rng.randrange(65536), tuple(rng.uniform(-220, 220) for _ in range(rng.choice([36, rng.randint(1, 36)]))),
                       rng.randrange(65536))
         frames, got = ours(ctl, amp, sp)
-        d = decode_all(db, frames)
+        d = decode_all(db, frames, strict=len(sp.voltages) == len(HS.outputs))
         assert all(x["seq"] == got.seq and x["session"] == got.session and x["n_channels"] == len(got.voltages)
                    for x in d)
         m = merged(d)
         assert [m[f"V{i}"] for i in range(len(got.voltages))] == pytest.approx(got.voltages, rel=1e-12, abs=1e-12)
 
         sa = Sample(rng.randrange(65536), rng.randrange(2**32),
-                    tuple(rng.uniform(-2.5e-3, 2.5e-3) for _ in range(rng.randint(1, 40))))
+                    tuple(rng.uniform(-2.5e-3, 2.5e-3) for _ in range(rng.choice([40, rng.randint(1, 40)]))))
         frames, got = ours(amp, ctl, sa)
-        m = merged(decode_all(db, frames))
+        m = merged(decode_all(db, frames, strict=len(sa.readings) == len(HS.inputs)))
         assert m["device_time_us"] == got.device_time_us and m["seq"] == got.seq
         assert [m[f"R{i}"] for i in range(len(got.readings))] == pytest.approx(got.readings, rel=1e-12, abs=1e-15)
 
