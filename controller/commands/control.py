@@ -100,6 +100,10 @@ def run(args) -> int:
     if url == "pty":
         raise UsageError("a pty is served by the amplifier side (piezohil emulate --link pty); give the path "
                          "it prints: --link serial:///dev/pts/N")
+    from controller.commands.linkopen import link_capacity
+
+    amp = d.meta.get("amplifier") or {}
+    link_capacity(url, d.n_outputs, d.n_inputs, d.meta["rate_hz"], 1000.0 / amp.get("heartbeat_ms", 20))
     link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)), args.faults)
     log = None
     if args.rrd or args.spawn_viewer:

@@ -45,11 +45,18 @@ def run(args) -> int:
 
     r = rigmod.load(args.rig)
     d = rd.build(r, args.rate)
+    from controller.commands.linkopen import link_capacity
+
+    amp = d.meta.get("amplifier") or {}
+    load = link_capacity(r.link.url, d.n_outputs, d.n_inputs, d.meta["rate_hz"],
+                         1000.0 / amp.get("heartbeat_ms", 20))  # proto: refuse a loop the link cannot carry
+    d.meta["link_load"] = load.describe()
     d.meta["clamp_v"] = d.clamp.tolist()
     d.save(args.output)
     if args.json:
         print(json.dumps({**d.meta, "file": args.output}, indent=2))
     else:
         print("\n".join(describe(d.meta)))
+        print(f"  {d.meta['link_load']}")
         print(f"  written to {args.output}")
     return 0
