@@ -5,7 +5,7 @@ excitation), advanced one fixed step at a time; :func:`serve` runs it in real ti
 
 Each step ``k`` (device time ``t_k = k dt``):
 1. the sensors read the state ``x_k`` and a :class:`Sample` (``seq = k mod 2^16``,
-   ``device_time_us = round(t_k 1e6) mod 2^32``) goes out at once (lowest latency);
+   ``device_time_us = floor(t_k 1e6 + 0.5) mod 2^32``) goes out at once (lowest latency);
 2. received messages are drained: commands act in order, setpoints are validated and the newest
    valid one wins (a controller answering sample ``k - 1`` is applied at ``t_k``: one sample of
    delay, as a real amplifier sampled and driven on the same clock);
@@ -357,7 +357,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
             k = emu.k
             # 1. sample of the current state, first
             if heard:
-                send(Sample(k & 0xFFFF, round(k * dt_us) & 0xFFFFFFFF, tuple(emu.readings())))
+                send(Sample(k & 0xFFFF, int(k * dt_us + 0.5) & 0xFFFFFFFF, tuple(emu.readings())))  # half up, as the spec
             elif k % hs_every == 0:
                 send(emu.handshake())
                 st.handshakes += 1
