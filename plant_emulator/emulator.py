@@ -211,7 +211,9 @@ class Emulator:
         if k - self._comm_start >= self.comm_window_steps:
             self._comm_start = k
             self._comm_bad = counters.frames_bad
-        elif self.safety.state == ARMED and counters.frames_bad - self._comm_bad >= COMM_BAD_FRAMES:
+        elif self.safety.state != ARMED:
+            self._comm_bad = counters.frames_bad  # only bad frames while ARMED count
+        elif counters.frames_bad - self._comm_bad >= COMM_BAD_FRAMES:
             self.safety.fault(FAULT_COMM)
 
     def status(self, seq: int, counters):
