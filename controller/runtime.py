@@ -123,7 +123,7 @@ def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[
         for i, (ch, k, fs) in enumerate(zip(hs.inputs, d.meta["sensor_kinds"], d.meta["sensor_full_scale"])):
             if int(ch.kind) != kinds[k]:
                 out.append(f"input {i + 1}: amplifier reports kind {int(ch.kind)}, the rig a {k} sensor")
-            elif ch.full_scale != float32(fs):
+            elif float32(ch.full_scale) != float32(fs):  # equal as the wire carries them
                 out.append(f"input {i + 1}: full scale {ch.full_scale:.9g}, the rig {fs:.9g}")
     if hs.rate_hz != d.meta["rate_hz"]:
         out.append(f"amplifier samples at {hs.rate_hz} Hz, the design is for {d.meta['rate_hz']:g} Hz")

@@ -178,3 +178,15 @@ def test_cantools_setpoint_applied_and_samples_decode_within_one_count(rig_path)
     sec = truthmod.build(rigmod.load(rig_path)).beam.sections[0]
     kappa = -sec.moment_per_volt * X / sec.rigidity
     assert np.mean(late[:, 0]) == pytest.approx(sec.neutral_axis * kappa, rel=0.01)
+
+
+def test_dbc_of_a_design_file_is_the_dbc_of_its_rig(tmp_path, cli):
+    """The design file records the amplifier description (one function, plant_emulator.wire), so
+    `dbc DESIGN.npz` on a bench without the rig file gives the same DBC as `dbc RIG`."""
+    out = tmp_path / "d.npz"
+    assert cli("design", "steel-cantilever", "-o", str(out)).returncode == 0
+    a = cli("dbc", str(out), "--fd")
+    b = cli("dbc", "steel-cantilever", "--fd")
+    assert a.returncode == 0 and a.stdout == b.stdout
+    r = cli("dbc", "--node", "16")
+    assert r.returncode == 2 and "--node" in r.stderr and "Traceback" not in r.stderr
