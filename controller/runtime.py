@@ -472,7 +472,7 @@ class Controller:
                                 late, mono() - start)
                 if self.amp_state in (State.FAULT, State.ESTOP):
                     reason = "amplifier_fault"
-                    st.faults.append(f"amplifier state {self.amp_state.name}, faults {self.amp_faults:#x}")
+                    st.faults.append(fault_advice(self.amp_state, self.amp_faults, link.url))  # proto: names + how to clear
                     break
                 st.cycles += 1
                 st.late.add_ns(late)

@@ -190,3 +190,91 @@ def test_dbc_of_a_design_file_is_the_dbc_of_its_rig(tmp_path, cli):
     assert a.returncode == 0 and a.stdout == b.stdout
     r = cli("dbc", "--node", "16")
     assert r.returncode == 2 and "--node" in r.stderr and "Traceback" not in r.stderr
+
+
+CANTOOLS_CLIENT = r"""
+import json, sys, time
+import can, cantools
+db = cantools.database.load_file(sys.argv[2])
+ids = {m.name: m.frame_id for m in db.messages}
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[1])
+X = float(sys.argv[3])
+def send(name, sig):
+    bus.send(can.Message(arbitration_id=ids[name], is_extended_id=False, data=db.encode_message(name, sig)))
+def status(seq):
+    for page, sig in ((0, {"version": 2, "state": 0, "faults": 0}), (1, {"rx_ok": 0, "rx_bad": 0, "rejected": 0}),
+                      (2, {"session": 0, "ack_seq": 0})):
+        send("STATUS_CTRL", {"page": page, "seq": seq, **sig})
+amp_ids = {ids["SAMPLE"], ids["STATUS_AMP"], ids["HANDSHAKE"]}
+session, state, worst, samples, seq = None, None, 0.0, 0, 0
+end = time.monotonic() + 10
+status(1)
+while session is None and time.monotonic() < end:
+    f = bus.recv(0.1)
+    if f is not None and f.arbitration_id == ids["STATUS_AMP"] and f.data[0] == 2:
+        session = db.decode_message(f.arbitration_id, bytes(f.data))["session"]
+    elif f is None:
+        status(2)
+send("COMMAND", {"code": 1, "node": 0, "session": session, "key": 0})
+end = time.monotonic() + 1.5
+scales = {s.name: s.scale for s in db.get_message_by_name("SAMPLE").signals if s.name.startswith("R")}
+while time.monotonic() < end:
+    f = bus.recv(0.05)
+    if f is None or f.arbitration_id not in amp_ids:
+        continue  # our own echoes on multicast
+    d = db.decode_message(f.arbitration_id, bytes(f.data), decode_choices=False)  # a plain decode: real lengths
+    if f.arbitration_id == ids["STATUS_AMP"] and d["page"] == 0:
+        state = d["state"]
+    elif f.arbitration_id == ids["SAMPLE"] and d["first_channel"] != 255:
+        raw = [int.from_bytes(f.data[4 + 2 * j:6 + 2 * j], "little", signed=True) for j in range(2)]
+        for j, (name, v) in enumerate((k, v) for k, v in d.items() if k.startswith("R")):
+            worst = max(worst, abs(v - raw[j] * scales[name]) / scales[name])
+        samples += 1
+        if d["first_channel"] == 0:
+            seq = (seq + 1) & 0xFFFF
+            send("SETPOINT", {"seq": seq, "session": session, "first_channel": 0, "n_channels": 1, "V0_act_e1": X})
+send("COMMAND", {"code": 2, "node": 0, "session": session, "key": 0})
+print(json.dumps({"session": session, "armed": state == 1, "samples": samples, "worst_counts": worst}))
+"""
+
+
+def test_classic_can_dbc_over_udp_multicast_in_a_network_namespace(rig_path, tmp_path):
+    """The same with the classic-CAN DBC on a python-can bus (udp_multicast in a private namespace):
+    cantools encodes the setpoint and plainly decodes every frame (8 bytes, as the DBC says)."""
+    import shutil
+    import uuid
+
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 for a private network namespace")
+    dbc = tmp_path / "rig.dbc"
+    dbc.write_text(dbc_text(rig_path, fd=False))
+    name = f"phdbc-{uuid.uuid4().hex[:8]}"
+    if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
+        pytest.skip("ip netns add failed")
+    X = 700.0
+    try:
+        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
+                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
+            if subprocess.run(["ip", "-n", name, *cmd], capture_output=True).returncode != 0:
+                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed")
+        url = "can://udp_multicast/239.74.163.2"
+        ns = ["ip", "netns", "exec", name]
+        emu = subprocess.Popen([*ns, sys.executable, "-m", "controller.cli", "emulate", rig_path, "--link", url,
+                                "--duration", "5", "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=ENV, cwd=ROOT)
+        assert json.loads(emu.stdout.readline())["event"] == "ready"
+        ctl = subprocess.run([*ns, sys.executable, "-c", CANTOOLS_CLIENT, "239.74.163.2", str(dbc), str(X)],
+                             capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+        assert ctl.returncode == 0, ctl.stderr
+        seen = json.loads(ctl.stdout.strip().splitlines()[-1])
+        out, err = emu.communicate(timeout=30)
+        assert emu.returncode == 0, err
+        summary = json.loads(out.strip().splitlines()[-1])
+    finally:
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    assert seen["session"] and seen["armed"] and seen["samples"] > 200
+    assert seen["worst_counts"] <= 1.0
+    assert summary["setpoints_accepted"] > 100 and summary["setpoints_rejected"]["session"] == 0
+    fs = describe(rigmod.load(rig_path)).output_full_scale[0]
+    assert abs(summary["max_abs_voltage_v"] - X) <= fs / 32767 / 2 * (1 + 1e-9)
+    assert summary["link"]["own_dropped"] > 0 and summary["link"]["frames_bad"] == 0
