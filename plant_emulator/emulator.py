@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_protocol.messages import PROTOCOL_VERSION, Command, CommandCode, Setpoint, Status
+
 from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
 from .realtime import sleep_until
@@ -136,8 +138,7 @@ class Emulator:
                 duration: float = 0.0, session: int | None = None, key: int = 0) -> bool:
         """Act on a command (a protocol ``CommandCode``); False if refused or unknown. ``session``
         and ``key`` come with state commands from the wire; None means a local (trusted) call."""
-        from firmware_protocol.messages import CommandCode as C
-
+        C = CommandCode
         s = self.safety
         now = self.t
         if code == C.ARM:
@@ -183,8 +184,6 @@ class Emulator:
     def handle(self, m, wall: float) -> str | None:
         """One received message; what to send back: "status" (a command was acted on, or
         refused), "handshake" (REQUEST_HANDSHAKE) or None."""
-        from firmware_protocol.messages import PROTOCOL_VERSION, Command, CommandCode, Setpoint, Status
-
         tm = type(m)
         if tm is Setpoint:
             age = wall - m.rx_time if m.rx_time is not None else 0.0
@@ -219,8 +218,6 @@ class Emulator:
     def status(self, seq: int, counters):
         """STATUS_AMP: state, faults, session; rx_bad counts damaged frames only (``frames_bad``:
         not this node's own echoes on a multicast bus, not other nodes' frames)."""
-        from firmware_protocol.messages import Status
-
         s = self.safety
         return Status(seq & 0xFF, s.state, s.faults, self.stats.messages & 0xFFFF, counters.frames_bad & 0xFFFF,
                       (s.rejected_total + sum(s.commands_refused.values())) & 0xFFFF,
@@ -311,7 +308,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
     """Serve ``link`` in real time until ``duration`` [s] of device time or ``stop()``; returns
     why it ended ("duration", "stopped", "link_closed"). Outputs end at 0 V and disarmed."""
     from firmware_protocol.links import LinkClosed
-    from firmware_protocol.messages import Sample, Status
+    from firmware_protocol.messages import Sample
 
     # A real amplifier drops frames the peer does not read; it never blocks its loop on them.
     link.write_timeout = 0.0
