@@ -200,3 +200,17 @@ def test_cli_amp_and_control_on_a_faulted_amplifier(damped_rig, cli, tmp_path):
     finally:
         emu.proc.terminate()
         emu.proc.communicate(timeout=20)
+
+
+def test_mirrored_constants_agree():
+    """safety.py and emulator.py mirror wire constants to stay link-free; they must not drift."""
+    from controller import runtime
+    from firmware_protocol import capacity, dbc, layout, messages
+    from plant_emulator import emulator, safety
+
+    assert safety.ESTOP_RELEASE_KEY == layout.ESTOP_RELEASE_KEY
+    assert (emulator.COMM_BAD_FRAMES, emulator.COMM_WINDOW) == (messages.COMM_BAD_FRAMES, messages.COMM_WINDOW)
+    assert dbc.CONTROLLER_HEARTBEAT_MS == runtime.HEARTBEAT_PERIOD * 1000 == 1000 / capacity.CTRL_HEARTBEAT_HZ
+    assert {safety.FAULT_WATCHDOG, safety.FAULT_COMM, safety.FAULT_ESTOP, safety.FAULT_PROTOCOL,
+            safety.FAULT_OVERVOLTAGE} == {int(Fault.WATCHDOG), int(Fault.COMM), int(Fault.ESTOP),
+                                          int(Fault.PROTOCOL), int(Fault.OVERVOLTAGE)}
