@@ -261,12 +261,15 @@ class Controller:
         self._hb_seq = (self._hb_seq + 1) & 0xFF
         c = self.link.counters
         running = self.amp_state == State.ARMED and self.k_last is not None
+        bad = getattr(c, "frames_bad", 0)
+        msg = Status(self._hb_seq, State.ARMED if running else State.IDLE, 0, c.messages_received & 0xFFFF,
+                     bad & 0xFFFF, 0, session=self.session, ack_seq=(self.k_last or 0) & 0xFFFF)
         try:
-            self.link.send(Status(self._hb_seq, State.ARMED if running else State.IDLE, 0,
-                                  c.messages_received & 0xFFFF, c.frames_bad & 0xFFFF, 0,
-                                  session=self.session, ack_seq=(self.k_last or 0) & 0xFFFF))
-        except AttributeError:  # counters without frames_bad (a foreign link): send zeros
-            self.link.send(Status(self._hb_seq, State.IDLE, 0, session=self.session))
+            self.link.send(msg)
+        except OSError as exc:  # EIO on a pty whose peer died: the link is gone, not the law
+            if isinstance(exc, LinkClosed):
+                raise
+            raise LinkClosed(f"{self.link.url}: {exc}") from exc
 
     def clear_fault(self, estop: bool = False, timeout: float = 1.0) -> State | None:
         """CLEAR_FAULT in the amplifier's current session (with the ESTOP release key when
