@@ -278,3 +278,19 @@ def test_classic_can_dbc_over_udp_multicast_in_a_network_namespace(rig_path, tmp
     fs = describe(rigmod.load(rig_path)).output_full_scale[0]
     assert abs(summary["max_abs_voltage_v"] - X) <= fs / 32767 / 2 * (1 + 1e-9)
     assert summary["link"]["own_dropped"] > 0 and summary["link"]["frames_bad"] == 0
+
+
+def test_odd_channel_counts_have_no_phantom_channel():
+    """3 inputs on classic CAN: frames with first_channel 0 (R0, R1) and 2 (R2 alone): no R3 for
+    the padding; 29 + 1 outputs on CAN FD: two 64-byte frames, V29 alone in the second."""
+    from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
+
+    hs = Handshake((OutputChannel(125.0, 100.0),) * 30, (InputChannel(InputKind.STRAIN, 1e-3),) * 3)
+    db = cantools.database.load_string(generate_dbc(handshake=hs), database_format="dbc")
+    sa = db.get_message_by_name("SAMPLE")
+    assert sorted(s.name for s in sa.signals if s.name.startswith("R")) == ["R0", "R1", "R2"]
+    assert [s.multiplexer_ids for s in sa.signals if s.name == "R2"] == [[2]]
+    fd = cantools.database.load_string(generate_dbc(fd=True, handshake=hs), database_format="dbc")
+    sp = fd.get_message_by_name("SETPOINT")
+    assert sp.length == 64 and len([s for s in sp.signals if s.name.startswith("V")]) == 30
+    assert [s.multiplexer_ids for s in sp.signals if s.name == "V29"] == [[29]]
