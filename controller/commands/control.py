@@ -64,6 +64,15 @@ def stability_problem(d) -> str | None:
     return None
 
 
+def _refused(msg: str, as_json: bool, reason: str) -> int:
+    """The amplifier is in FAULT/ESTOP (or ARMED by another controller): say so and how to clear
+    it, exit 3 (a fault, not a usage error)."""
+    if as_json:
+        print(json.dumps({"reason": reason, "fault": True, "faults": [msg], "cycles": 0}, indent=2))
+    print(f"piezohil control: {msg}", file=sys.stderr)
+    return 3
+
+
 def run(args) -> int:
     from controller import runtime
     from controller.cli import UsageError
@@ -91,6 +100,10 @@ def run(args) -> int:
     if url == "pty":
         raise UsageError("a pty is served by the amplifier side (piezohil emulate --link pty); give the path "
                          "it prints: --link serial:///dev/pts/N")
+    from controller.commands.linkopen import link_capacity
+
+    amp = d.meta.get("amplifier") or {}
+    link_capacity(url, d.n_outputs, d.n_inputs, d.meta["rate_hz"], 1000.0 / amp.get("heartbeat_ms", 20))
     link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)), args.faults)
     log = None
     if args.rrd or args.spawn_viewer:
@@ -109,12 +122,18 @@ def run(args) -> int:
                                                            spin=max(0.0, args.spin_us) * 1e-6))
     stopping: list[int] = []
     old = {s: signal.signal(s, lambda n, f: stopping.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
+    refused = None
     try:
         try:
             ctl.connect()
+        except runtime.AmplifierFaulted as exc:
+            # No 0 V / DISARM here: the amplifier is already at 0 V, or another controller drives it.
+            refused = str(exc)
         except runtime.ControlError as exc:
             ctl.safe_stop()
             raise UsageError(str(exc)) from None
+        if refused:
+            return _refused(refused, args.json, ctl.reason)
         on_start = None
         if args.impulse:
             ex = d.meta["excitation"]
