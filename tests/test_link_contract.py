@@ -209,7 +209,8 @@ def test_pty_send_to_a_reader_that_stopped_waits_at_most_its_timeout(pty_pair, s
 def test_can_send_to_a_full_queue_waits_at_most_its_timeout_for_the_whole_message():
     """python-can virtual bus, the receiver's queue one frame long and never read: a frame waits
     ``timeout`` for room (python-can's ``send(timeout)``), then is dropped and counted; the four
-    frames of one 8-channel Setpoint share one deadline (so about 0.1 s, not 4 x 0.1 s)."""
+    frames of one 8-channel Setpoint (8 classic frames in protocol v2) share one deadline (so about
+    0.1 s, not 8 x 0.1 s)."""
     ch = f"contract-{time.monotonic_ns()}"
     with open_link(f"can://virtual/{ch}", role="controller") as tx, \
             open_link(f"can://virtual/{ch}?rx_queue_size=1", role="amplifier") as rx:
@@ -221,13 +222,16 @@ def test_can_send_to_a_full_queue_waits_at_most_its_timeout_for_the_whole_messag
         t = time.monotonic()
         tx.send(Setpoint(3, (1.0,)), timeout=0.05)
         assert 0.04 <= time.monotonic() - t < 1.0 and tx.counters.tx_dropped == 2
+        big = Setpoint(4, tuple(float(i) for i in range(8)))
+        frames = len(tx.encode(big))
+        assert frames == 8  # one channel per classic frame after the v2 header (seq, session, first, n)
         t = time.monotonic()
-        tx.send(Setpoint(4, tuple(float(i) for i in range(8))), timeout=0.1)
-        assert 0.09 <= time.monotonic() - t < 0.35 and tx.counters.tx_dropped == 6
+        tx.send(big, timeout=0.1)
+        assert 0.09 <= time.monotonic() - t < 0.35 and tx.counters.tx_dropped == 2 + frames
         tx.write_timeout = 0.0  # the default of send()
         t = time.monotonic()
         tx.send(Setpoint(5, (1.0,)))
-        assert tx.counters.tx_dropped == 7 and time.monotonic() - t < 0.05
+        assert tx.counters.tx_dropped == 3 + frames and time.monotonic() - t < 0.05
         assert rx.recv(0).seq == 1 and rx.recv(0) is None
 
 
