@@ -24,6 +24,21 @@ from .beam import Actuator, BeamSpec, Segment, Support, DOF_NAMES
 from .materials import Material
 
 
+# Bounds on every number that sizes memory or time, or that goes on the wire (the handshake
+# carries at most 64 channels and float32 full scales; rates are whole Hz in a u16). The README's
+# rig-file section lists them; a value outside is refused on load with its range in the message.
+MAX_ELEMENTS = 500  #: FE elements of the design beam (1002 DOFs: dense matrices of 8 MB)
+MAX_TRUTH_ELEMENTS = 1000  #: elements x [emulator] refine of the truth model
+MAX_CHANNELS = 64  #: actuators and sensors each (the handshake's limit)
+MAX_RATE_HZ = 65535  #: loop and emulator rates, whole Hz (the handshake's u16)
+MAX_FILE_BYTES = 1 << 20  #: a rig file larger than 1 MiB is refused before parsing
+WATCHDOG_S = (1e-3, 10.0)  #: [link] watchdog, s
+LOSS_PERIODS = (1, 100_000)  #: [link] loss_periods (and at most 10 s at the loop rate)
+MAX_LOSS_S = 10.0
+MAX_HORIZON_S = 100.0  #: offline horizon, s
+MAX_CLAMP_V = 1e6  #: an actuator's voltage clamp, V (the paper's 4.2 mm Kynar reaches 126 kV; float32 on the wire)
+
+
 class RigError(ValueError):
     """A rig file problem: ``source`` (file or rig name), ``field`` (dotted path), ``problem``."""
 
@@ -224,6 +239,13 @@ _TYPES = {float: "a number", int: "an integer", str: "a string", bool: "true or 
           list: "a list", dict: "a table"}
 
 
+def _range(lo: float | None, hi: float | None, unit: str = "") -> str:
+    u = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        return f"in [{lo:g}, {hi:g}]{u}"
+    return f"at least {lo:g}{u}" if lo is not None else f"at most {hi:g}{u}"
+
+
 class _Reader:
     def __init__(self, source: str):
         self.source = source
@@ -250,7 +272,10 @@ class _Reader:
         return val
 
     def value(self, t: dict, key: str, path: str, typ: type, default: Any = ...,
-              positive: bool = False, nonneg: bool = False, choices: tuple | None = None) -> Any:
+              positive: bool = False, nonneg: bool = False, choices: tuple | None = None,
+              lo: float | None = None, hi: float | None = None, unit: str = "", zero_ok: bool = False) -> Any:
+        """A typed field; ``lo``/``hi`` bound it (inclusive, in ``unit``), ``zero_ok`` lets 0 (an
+        "unset" default) pass the bounds."""
         p = f"{path}.{key}" if path else key
         if key not in t:
             if default is ...:
@@ -277,6 +302,9 @@ class _Reader:
             if key_v not in choices:
                 raise self.fail(p, f"must be one of {', '.join(map(str, choices))}; got {v!r}")
             v = key_v
+        if (lo is not None or hi is not None) and not (zero_ok and v == 0):
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise self.fail(p, f"must be {_range(lo, hi, unit)}{' (or 0)' if zero_ok else ''}, got {v!r}")
         return v
 
     def no_unknown(self, t: dict, known: set[str], path: str) -> None:
@@ -302,12 +330,14 @@ class _Reader:
                                 "tensile_strength", "tensile_strength_max"}, p)
             m = Material(
                 name=self.value(v, "name", p, str, "custom"),
-                youngs_modulus=self.value(v, "youngs_modulus", p, float, positive=True),
-                density=self.value(v, "density", p, float, positive=True),
-                d31=self.value(v, "d31", p, float, 0.0),
-                max_field=self.value(v, "max_field", p, float, None, positive=True),
-                tensile_strength=self.value(v, "tensile_strength", p, float, None, positive=True),
-                tensile_strength_max=self.value(v, "tensile_strength_max", p, float, None, positive=True),
+                youngs_modulus=self.value(v, "youngs_modulus", p, float, positive=True, lo=1e3, hi=1e13, unit="Pa"),
+                density=self.value(v, "density", p, float, positive=True, lo=1.0, hi=1e5, unit="kg/m^3"),
+                d31=self.value(v, "d31", p, float, 0.0, lo=-1e-6, hi=1e-6, unit="m/V"),
+                max_field=self.value(v, "max_field", p, float, None, positive=True, lo=1.0, hi=1e10, unit="V/m"),
+                tensile_strength=self.value(v, "tensile_strength", p, float, None, positive=True, lo=1.0, hi=1e11,
+                                            unit="Pa"),
+                tensile_strength_max=self.value(v, "tensile_strength_max", p, float, None, positive=True, lo=1.0,
+                                                hi=1e11, unit="Pa"),
             )
         else:
             raise self.fail(p, f"must be a material name or an inline table, got {v!r}")
@@ -335,7 +365,7 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
 
     beam = r.table(doc, "beam", "beam", required=True)
     r.no_unknown(beam, {"width", "mass_matrix", "segment"}, "beam")
-    width = r.value(beam, "width", "beam", float, positive=True)
+    width = r.value(beam, "width", "beam", float, positive=True, lo=1e-6, hi=10.0, unit="m")
     mass_matrix = r.value(beam, "mass_matrix", "beam", str, "consistent", choices=("lumped", "consistent"))
     seg_tables = r.tables(beam, "segment", "beam.segment")
     if not seg_tables:
@@ -345,12 +375,14 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
         p = f"beam.segment[{i}]"
         r.no_unknown(s, {"length", "thickness", "material", "elements"}, p)
         segments.append(Segment(
-            length=r.value(s, "length", p, float, positive=True),
-            thickness=r.value(s, "thickness", p, float, positive=True),
+            length=r.value(s, "length", p, float, positive=True, lo=1e-6, hi=100.0, unit="m"),
+            thickness=r.value(s, "thickness", p, float, positive=True, lo=1e-7, hi=1.0, unit="m"),
             material=r.material(s, "material", p, piezo=False),
-            elements=r.value(s, "elements", p, int, 1, positive=True),
+            elements=r.value(s, "elements", p, int, 1, positive=True, hi=MAX_ELEMENTS),
         ))
     n_el = sum(s.elements for s in segments)
+    if n_el > MAX_ELEMENTS:
+        raise r.fail("beam.segment", f"{n_el} elements in all: at most {MAX_ELEMENTS}")
     n_nodes = n_el + 1
 
     supports = []
@@ -363,6 +395,10 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
         fix = r.value(s, "fix", p, list, ["y", "theta"])
         if not fix or any(f not in DOF_NAMES for f in fix):
             raise r.fail(f"{p}.fix", f"must be a non-empty list of \"y\" and/or \"theta\", got {fix!r}")
+        prev = next((x for x in supports if x.node == node), None)
+        if prev is not None:  # two tables on one node: their restraints add up
+            supports.remove(prev)
+            fix = [*prev.fix, *fix]
         supports.append(Support(node, tuple(dict.fromkeys(fix))))
     if not supports:
         raise r.fail("support", "no supports: a free beam has rigid-body modes; "
@@ -378,10 +414,15 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
         if any(x.element == el for x in actuators):
             raise r.fail(f"{p}.element", f"element {el} already has an actuator")
         actuators.append(Actuator(el, r.material(a, "material", p, piezo=True),
-                                  r.value(a, "thickness", p, float, positive=True)))
+                                  r.value(a, "thickness", p, float, positive=True, lo=1e-7, hi=0.1, unit="m")))
+        if len(actuators) > MAX_CHANNELS:
+            raise r.fail("actuator", f"at most {MAX_CHANNELS} actuators (the handshake's channel limit)")
 
     sensors = []
-    for i, s in enumerate(r.tables(doc, "sensor", "sensor"), 1):
+    sensor_tables = r.tables(doc, "sensor", "sensor")
+    if len(sensor_tables) > MAX_CHANNELS:
+        raise r.fail("sensor", f"{len(sensor_tables)} sensors: at most {MAX_CHANNELS} (the handshake's channel limit)")
+    for i, s in enumerate(sensor_tables, 1):
         p = f"sensor[{i}]"
         r.no_unknown(s, {"kind", "element", "node", "surface", "noise", "resolution", "full_scale"}, p)
         kind = r.value(s, "kind", p, str, choices=("strain", "displacement"))
@@ -399,12 +440,17 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
             if "element" in s:
                 raise r.fail(f"{p}.element", "a displacement sensor sits at a node: give 'node', not 'element'")
         default_fs = 1e-3  # 1000 microstrain or 1 mm
+        # The full scale travels as float32 in the handshake and sets the int16 gain 32767 / fs:
+        # 1e-12..10 (m/m or m) is every physical strain gauge or displacement sensor, well inside.
+        fs = r.value(s, "full_scale", p, float, default_fs, positive=True, lo=1e-12, hi=10.0,
+                     unit="(m/m or m)")
         sensors.append(Sensor(
             kind=kind, element=el, node=node,
             surface=r.value(s, "surface", p, str, "bottom", choices=("top", "bottom")),
-            noise=r.value(s, "noise", p, float, 0.0, nonneg=True),
-            resolution=r.value(s, "resolution", p, float, 0.0, nonneg=True),
-            full_scale=r.value(s, "full_scale", p, float, default_fs, positive=True),
+            noise=r.value(s, "noise", p, float, 0.0, nonneg=True, hi=fs, unit="(at most the full scale)"),
+            resolution=r.value(s, "resolution", p, float, 0.0, nonneg=True, hi=fs,
+                               unit="(at most the full scale)"),
+            full_scale=fs,
         ))
 
     ex = r.table(doc, "excitation", "excitation")
@@ -413,11 +459,12 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     excitation = Excitation(
         kind=r.value(ex, "kind", "excitation", str, d.kind, choices=("none", "impulse", "sine", "chirp", "random")),
         node=r.value(ex, "node", "excitation", int, n_nodes),
-        amplitude=r.value(ex, "amplitude", "excitation", float, d.amplitude),
-        duration=r.value(ex, "duration", "excitation", float, d.duration, positive=True),
-        frequency=r.value(ex, "frequency", "excitation", float, d.frequency, positive=True),
-        frequency_end=r.value(ex, "frequency_end", "excitation", float, d.frequency_end, positive=True),
-        start=r.value(ex, "start", "excitation", float, d.start, nonneg=True),
+        amplitude=r.value(ex, "amplitude", "excitation", float, d.amplitude, lo=-1e4, hi=1e4, unit="N"),
+        duration=r.value(ex, "duration", "excitation", float, d.duration, positive=True, lo=1e-6, hi=3600.0, unit="s"),
+        frequency=r.value(ex, "frequency", "excitation", float, d.frequency, positive=True, lo=1e-3, hi=1e6, unit="Hz"),
+        frequency_end=r.value(ex, "frequency_end", "excitation", float, d.frequency_end, positive=True,
+                              lo=1e-3, hi=1e6, unit="Hz"),
+        start=r.value(ex, "start", "excitation", float, d.start, nonneg=True, hi=3600.0, unit="s"),
         seed=r.value(ex, "seed", "excitation", int, d.seed),
     )
     if not 1 <= excitation.node <= n_nodes:
@@ -428,16 +475,21 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     d = Control()
     control = Control(
         law=r.value(c, "law", "control", str, d.law, choices=("mimsc", "imsc", "pinv")),
-        weighting=r.value(c, "weighting", "control", float, d.weighting, positive=True),
+        weighting=r.value(c, "weighting", "control", float, d.weighting, positive=True, lo=1e-6, hi=1e6),
         modes=r.value(c, "modes", "control", int, d.modes, nonneg=True),
-        time_sharing_interval=r.value(c, "time_sharing_interval", "control", float, d.time_sharing_interval, nonneg=True),
-        rate=r.value(c, "rate", "control", float, d.rate, positive=True),
-        step=r.value(c, "step", "control", float, d.step, nonneg=True),
-        horizon=r.value(c, "horizon", "control", float, d.horizon, positive=True),
+        time_sharing_interval=r.value(c, "time_sharing_interval", "control", float, d.time_sharing_interval,
+                                      nonneg=True, hi=10.0, unit="s"),
+        rate=r.value(c, "rate", "control", float, d.rate, positive=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz"),
+        step=r.value(c, "step", "control", float, d.step, nonneg=True, lo=1e-8, hi=1.0, unit="s", zero_ok=True),
+        horizon=r.value(c, "horizon", "control", float, d.horizon, positive=True, lo=1e-3, hi=MAX_HORIZON_S, unit="s"),
         damping=r.value(c, "damping", "control", float, d.damping, nonneg=True),
         plant_modes=r.value(c, "plant_modes", "control", int, d.plant_modes, nonneg=True),
         enabled=r.value(c, "enabled", "control", bool, d.enabled),
     )
+    if not float(control.rate).is_integer():
+        raise r.fail("control.rate", f"must be a whole number of Hz (the handshake carries it so), got {control.rate!r}")
+    if control.step and control.step > control.horizon:
+        raise r.fail("control.step", f"must not exceed the horizon ({control.horizon:g} s), got {control.step!r}")
     if control.plant_modes and control.modes and control.plant_modes < control.modes:
         raise r.fail("control.plant_modes", f"must be at least control.modes ({control.modes}) or 0 (all)")
     if control.damping >= 1:
@@ -446,8 +498,10 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     lim = r.table(doc, "limits", "limits")
     r.no_unknown(lim, set(Limits.__dataclass_fields__), "limits")
     limits = Limits(
-        voltage=r.value(lim, "voltage", "limits", float, 0.0, nonneg=True),
-        slew_rate=r.value(lim, "slew_rate", "limits", float, 0.0, nonneg=True),
+        voltage=r.value(lim, "voltage", "limits", float, 0.0, nonneg=True, lo=1e-3, hi=MAX_CLAMP_V, unit="V",
+                        zero_ok=True),
+        slew_rate=r.value(lim, "slew_rate", "limits", float, 0.0, nonneg=True, lo=1e-3, hi=1e12, unit="V/s",
+                          zero_ok=True),
     )
 
     ln = r.table(doc, "link", "link")
@@ -456,9 +510,14 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     link = Link(
         url=r.value(ln, "url", "link", str, d.url),
         node_id=r.value(ln, "node_id", "link", int, d.node_id),
-        loss_periods=r.value(ln, "loss_periods", "link", int, d.loss_periods, positive=True),
-        watchdog=r.value(ln, "watchdog", "link", float, d.watchdog, positive=True),
+        loss_periods=r.value(ln, "loss_periods", "link", int, d.loss_periods, positive=True,
+                             lo=LOSS_PERIODS[0], hi=LOSS_PERIODS[1], unit="periods"),
+        watchdog=r.value(ln, "watchdog", "link", float, d.watchdog, positive=True,
+                         lo=WATCHDOG_S[0], hi=WATCHDOG_S[1], unit="s"),
     )
+    if link.loss_periods / control.rate > MAX_LOSS_S:
+        raise r.fail("link.loss_periods", f"{link.loss_periods} periods at {control.rate:g} Hz is "
+                                          f"{link.loss_periods / control.rate:g} s: at most {MAX_LOSS_S:g} s")
     if not 0 <= link.node_id <= 15:
         raise r.fail("link.node_id", f"must be in 0..15, got {link.node_id}")
 
@@ -478,8 +537,9 @@ def _observer_config(r: _Reader, t: dict) -> ObserverConfig:
     return ObserverConfig(
         modes=r.value(t, "modes", p, int, d.modes, nonneg=True),
         control_modes=r.value(t, "control_modes", p, int, d.control_modes, nonneg=True),
-        process_noise=r.value(t, "process_noise", p, float, d.process_noise, positive=True),
-        measurement_noise=r.value(t, "measurement_noise", p, float, d.measurement_noise, nonneg=True),
+        process_noise=r.value(t, "process_noise", p, float, d.process_noise, positive=True, lo=1e-12, hi=1e6),
+        measurement_noise=r.value(t, "measurement_noise", p, float, d.measurement_noise, nonneg=True,
+                                  lo=1e-15, hi=10.0, unit="(m/m or m)", zero_ok=True),
         gains=r.value(t, "gains", p, str, d.gains, choices=("discrete", "continuous")),
     )
 
@@ -504,45 +564,100 @@ def _emulator_config(r: _Reader, t: dict) -> EmulatorConfig:
         refine=r.value(t, "refine", p, int, d.refine, positive=True),
         mass_matrix=r.value(t, "mass_matrix", p, str, d.mass_matrix, choices=("", "lumped", "consistent")),
         damping=tuple(zeta),
-        stiffness_error=r.value(t, "stiffness_error", p, float, d.stiffness_error),
-        mass_error=r.value(t, "mass_error", p, float, d.mass_error),
+        stiffness_error=r.value(t, "stiffness_error", p, float, d.stiffness_error, hi=10.0),
+        mass_error=r.value(t, "mass_error", p, float, d.mass_error, hi=10.0),
         modes=r.value(t, "modes", p, int, d.modes, nonneg=True),
-        rate=r.value(t, "rate", p, float, d.rate, nonneg=True),
-        bandwidth=r.value(t, "bandwidth", p, float, d.bandwidth, nonneg=True),
-        slew_rate=r.value(t, "slew_rate", p, float, d.slew_rate),
-        heartbeat=r.value(t, "heartbeat", p, float, d.heartbeat, positive=True),
-        stale=r.value(t, "stale", p, float, d.stale, nonneg=True),
-        seed=r.value(t, "seed", p, int, d.seed),
-        output_full_scale=r.value(t, "output_full_scale", p, float, d.output_full_scale, nonneg=True),
+        rate=r.value(t, "rate", p, float, d.rate, nonneg=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz", zero_ok=True),
+        bandwidth=r.value(t, "bandwidth", p, float, d.bandwidth, nonneg=True, lo=1e-3, hi=1e7, unit="Hz",
+                          zero_ok=True),
+        slew_rate=r.value(t, "slew_rate", p, float, d.slew_rate, hi=1e12, unit="V/s"),
+        heartbeat=r.value(t, "heartbeat", p, float, d.heartbeat, positive=True, lo=0.1, hi=1000.0, unit="Hz"),
+        stale=r.value(t, "stale", p, float, d.stale, nonneg=True, lo=1e-4, hi=WATCHDOG_S[1], unit="s", zero_ok=True),
+        seed=r.value(t, "seed", p, int, d.seed, lo=0, hi=2**63 - 1),
+        output_full_scale=r.value(t, "output_full_scale", p, float, d.output_full_scale, nonneg=True,
+                                  lo=1e-3, hi=10 * MAX_CLAMP_V, unit="V", zero_ok=True),
     )
+    if cfg.rate and not float(cfg.rate).is_integer():
+        raise r.fail(f"{p}.rate", f"must be a whole number of Hz, got {cfg.rate!r}")
     for key in ("stiffness_error", "mass_error"):
         if not getattr(cfg, key) > -1.0:
-            raise r.fail(f"{p}.{key}", f"a relative error must be above -1, got {getattr(cfg, key)!r}")
+            raise r.fail(f"{p}.{key}", f"a relative error must be in (-1, 10], got {getattr(cfg, key)!r}")
     if cfg.refine > 200:
         raise r.fail(f"{p}.refine", f"at most 200, got {cfg.refine}")
     return cfg
 
 
+#: two supports that hold only y must be at least this fraction of the beam's length apart: closer
+#: pins leave a near-mechanism (a rotation about the pair resisted only by round-off)
+MIN_PIN_SPACING = 1e-3
+
+
+def rigid_body_motions(x, supports) -> int:
+    """How many rigid-body motions (0, 1 or 2) the ``supports`` leave a beam with nodes at ``x`` [m].
+
+    Structural, not numerical: the beam is one connected chain of elements of positive rigidity,
+    so its only zero-energy motions are the rigid ones, ``y = a + b x``, ``theta = b``. A fixed
+    ``y`` at node n removes ``a + b x_n = 0``, a fixed ``theta`` removes ``b = 0``; the motions left
+    are 2 minus the rank of those constraints (computed on x scaled by the length, so it holds
+    at any mesh size, which the former eigenvalue test on K, mixing m and rad, did not)."""
+    import numpy as np
+
+    span = float(x[-1] - x[0]) or 1.0
+    rows = [[1.0, (x[s.node - 1] - x[0]) / span] for s in supports if "y" in s.fix]
+    rows += [[0.0, 1.0] for s in supports if "theta" in s.fix]
+    if not rows:
+        return 2
+    return 2 - int(np.linalg.matrix_rank(np.asarray(rows), tol=1e-12))
+
+
 def _check_restrained(rig: Rig, r: _Reader) -> None:
-    """A beam held only in y at one node (or only in theta) still has a rigid-body mode."""
+    """Refuse supports that leave a rigid-body motion, pins too close together, and numbers the
+    FE model cannot hold; then the bounds that need the built model (clamps, truth size, modes)."""
     import numpy as np
 
     from .beam import build
 
+    spec = rig.beam
+    truth_el = spec.n_elements * rig.emulator_config.refine
+    if truth_el > MAX_TRUTH_ELEMENTS:
+        raise r.fail("emulator.refine", f"{spec.n_elements} elements x refine {rig.emulator_config.refine} = "
+                                        f"{truth_el} truth elements: at most {MAX_TRUTH_ELEMENTS}")
     try:
         with np.errstate(all="raise"):
-            model = build(rig.beam)
+            model = build(spec)
             Kf, Mf = model.K_free, model.M_free
             if not (np.all(np.isfinite(Kf)) and np.all(np.isfinite(Mf))):
                 raise FloatingPointError("non-finite matrix")
-            # Rank test on the stiffness: a mechanism gives a zero eigenvalue.
-            eig = np.linalg.eigvalsh(Kf)
-    except (FloatingPointError, OverflowError, ZeroDivisionError, np.linalg.LinAlgError) as exc:
+    except (FloatingPointError, OverflowError, ZeroDivisionError) as exc:
         raise r.fail("beam", f"the beam's numbers are out of range for the FE model ({exc}): check the "
                              "lengths, thicknesses, moduli and densities") from None
-    if eig[0] <= 1e-9 * eig[-1]:
+    if rigid_body_motions(model.x, spec.supports):
         raise r.fail("support", "the supports leave a rigid-body motion (the beam can move or turn "
                                 "freely); restrain more DOFs")
+    pins = sorted(float(model.x[s.node - 1]) for s in spec.supports if s.fix == ("y",))
+    if not any("theta" in s.fix for s in spec.supports) and len(pins) >= 2:
+        span = float(model.x[-1])
+        if pins[-1] - pins[0] < MIN_PIN_SPACING * span:
+            raise r.fail("support", f"the pins are {pins[-1] - pins[0]:.3g} m apart on a {span:g} m beam: at least "
+                                    f"{MIN_PIN_SPACING:g} of the length, or the beam turns about them almost freely")
+    n_free = int(model.free.size)
+    for key, v in (("control.modes", rig.control.modes), ("control.plant_modes", rig.control.plant_modes),
+                   ("observer.modes", rig.observer_config.modes),
+                   ("observer.control_modes", rig.observer_config.control_modes)):
+        if v > n_free:
+            raise r.fail(key, f"{v} modes, but the beam has {n_free} free DOFs (so {n_free} modes)")
+    if rig.emulator_config.modes > 2 * (truth_el + 1):
+        raise r.fail("emulator.modes", f"{rig.emulator_config.modes} modes, more than the truth model's DOFs")
+    cap, fs = rig.limits.voltage, rig.emulator_config.output_full_scale
+    for j, v in enumerate(model.voltage_limits):
+        clamp = min(float(v), cap) if cap > 0 else float(v)
+        if not 1e-3 <= clamp <= MAX_CLAMP_V:
+            raise r.fail(f"actuator[{j + 1}]", f"its voltage clamp is {clamp:.4g} V: must be in [0.001, {MAX_CLAMP_V:g}] V "
+                                              "(check max_field, tensile_strength and thickness, or set [limits] voltage)")
+        if fs and not fs > clamp * (1 + 1e-6):
+            raise r.fail("emulator.output_full_scale", f"{fs:g} V must exceed the clamp {clamp:g} V of actuator "
+                                                       f"{j + 1} (beyond-limit setpoints must be representable to be "
+                                                       "rejected)")
 
 
 # --------------------------------------------------------------------------- loading
@@ -555,10 +670,14 @@ def builtin_names() -> list[str]:
 
 def loads(text: str, source: str = "<string>", name: str = "") -> Rig:
     """Load a rig from TOML text."""
+    if len(text) > MAX_FILE_BYTES:
+        raise RigError(source, "", f"{len(text)} characters: a rig file is at most {MAX_FILE_BYTES} bytes")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigError(source, "", f"not valid TOML: {exc}") from None
+    except RecursionError:  # arrays or inline tables nested thousands deep
+        raise RigError(source, "", "not a rig: values nested too deep") from None
     return parse(doc, source, name)
 
 
@@ -567,6 +686,8 @@ def load(ref: str | Path) -> Rig:
     p = Path(ref)
     if p.is_file():
         try:
+            if p.stat().st_size > MAX_FILE_BYTES:
+                raise RigError(str(p), "", f"{p.stat().st_size} bytes: a rig file is at most {MAX_FILE_BYTES}")
             text = p.read_bytes().decode("utf-8")
         except (OSError, UnicodeDecodeError) as exc:
             raise RigError(str(p), "", f"cannot read: {exc}") from None
