@@ -17,6 +17,19 @@ from .errors import DesignFileError
 FORMAT = "piezohil-design"
 VERSION = 1
 
+# Bounds checked before anything is read (a design file is user input: a small archive may declare
+# a 4 GiB member). Members are the arrays below and nothing else; each at most MAX_MEMBER_BYTES.
+MEMBERS = ("A", "B", "C", "L", "K", "clamp", "interval_steps", "meta")
+MAX_FILE_BYTES = 256 << 20  #: the archive on disk
+MAX_MEMBER_BYTES = 64 << 20  #: one array, uncompressed (A of 2048 states is 32 MiB)
+MAX_TOTAL_BYTES = 256 << 20  #: all arrays, uncompressed
+MAX_STATES = 2048  #: observer states (twice the modes)
+MAX_CHANNELS = 64  #: sensors and actuators each (the handshake carries at most 64)
+MAX_WINDOWS = 4096  #: time-sharing windows
+RATE_HZ = (1, 65535)  #: loop rate, whole Hz (the handshake's u16)
+LOSS_PERIODS = (1, 100_000)  #: periods without a sample before the link counts as lost
+MAX_LOSS_S = 10.0  #: ... and at most this long at the design's rate
+
 
 @dataclass
 class RuntimeDesign:
@@ -72,6 +85,7 @@ class RuntimeDesign:
         def bad(problem: str) -> DesignFileError:
             return DesignFileError(f"{path}: {problem}")
 
+        _check_archive(path, bad)
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
@@ -100,6 +114,11 @@ class RuntimeDesign:
               and clamp.shape == (B.shape[1],))
         if not ok:
             raise bad("array shapes are inconsistent")
+        if S > MAX_STATES or C.shape[0] > MAX_CHANNELS or B.shape[1] > MAX_CHANNELS or K.shape[0] > MAX_WINDOWS:
+            raise bad(f"too large: {S} states (at most {MAX_STATES}), {C.shape[0]} sensors and {B.shape[1]} "
+                      f"actuators (at most {MAX_CHANNELS} each), {K.shape[0]} windows (at most {MAX_WINDOWS})")
+        if S < 1 or C.shape[0] < 1 or B.shape[1] < 1 or K.shape[0] < 1:
+            raise bad("array shapes are empty")
         if np.any(clamp <= 0):
             raise bad("clamps must be positive")
         ivs = arrays["interval_steps"]
@@ -127,14 +146,22 @@ def _check_meta(meta: dict, p: int, m: int, bad) -> None:
     is_pos = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) and x > 0  # noqa: E731
     num("dt")
     num("rate_hz")
+    rate, dt = meta["rate_hz"], meta["dt"]
+    if not (float(rate).is_integer() and RATE_HZ[0] <= rate <= RATE_HZ[1]):
+        raise bad(f"metadata 'rate_hz' must be a whole number of Hz in [{RATE_HZ[0]}, {RATE_HZ[1]}], got {rate!r}")
+    if abs(dt * rate - 1.0) > 1e-9:
+        raise bad(f"metadata 'dt' ({dt!r} s) must be 1 / rate_hz ({1.0 / rate!r} s)")
     seq("sensor_kinds", p, lambda x: x in ("strain", "displacement"), '"strain"/"displacement"')
     seq("sensor_full_scale", p, is_pos, "positive numbers")
     seq("sensor_places", p, is_int, "integers")
     seq("actuator_elements", m, is_int, "integers")
-    for key in ("node_id", "loss_periods"):
-        v = meta.get(key)
-        if not is_int(v) or not (0 <= v <= 15 if key == "node_id" else v > 0):
-            raise bad(f"metadata {key!r} out of range: {v!r}")
+    v = meta.get("node_id")
+    if not is_int(v) or not 0 <= v <= 15:
+        raise bad(f"metadata 'node_id' must be in [0, 15], got {v!r}")
+    v = meta.get("loss_periods")
+    if not is_int(v) or not LOSS_PERIODS[0] <= v <= LOSS_PERIODS[1] or v / meta["rate_hz"] > MAX_LOSS_S:
+        raise bad(f"metadata 'loss_periods' must be in [{LOSS_PERIODS[0]}, {LOSS_PERIODS[1]}] periods and at most "
+                  f"{MAX_LOSS_S:g} s at the design's rate, got {v!r}")
     ex = meta.get("excitation")
     if not (isinstance(ex, dict) and is_int(ex.get("node")) and all(
             isinstance(ex.get(k), (int, float)) and not isinstance(ex.get(k), bool) for k in ("amplitude", "duration"))):
@@ -147,3 +174,38 @@ def _check_meta(meta: dict, p: int, m: int, bad) -> None:
                 isinstance(v.get(k, 0.0), (int, float)) and not isinstance(v.get(k, 0.0), bool)
                 for k in ("radius", "controlled_radius"))):
             raise bad(f"metadata 'stability.{which}' must hold a stable flag and numeric radii")
+
+
+def _check_archive(path: Path, bad) -> None:
+    """Names and declared sizes of the zip members, read from the central directory only: an extra
+    member or one too large is refused before a byte of it is decompressed."""
+    import zipfile
+
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise bad("no such file") from None
+    except OSError as exc:
+        raise bad(f"cannot read ({exc})") from None
+    if size > MAX_FILE_BYTES:
+        raise bad(f"{size} bytes: a design file is at most {MAX_FILE_BYTES} bytes")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+    except Exception as exc:  # BadZipFile, NotImplementedError (an unknown method), OSError, ...
+        raise bad(f"not a piezohil design file (not a zip archive: {type(exc).__name__}: {exc})") from None
+    allowed = {f"{k}.npy" for k in MEMBERS}
+    seen: set[str] = set()
+    total = 0
+    for info in infos:
+        if info.filename not in allowed:
+            raise bad(f"unexpected member {info.filename[:80]!r} (a design holds only "
+                      f"{', '.join(sorted(allowed))})")
+        if info.filename in seen:
+            raise bad(f"member {info.filename!r} appears twice")
+        seen.add(info.filename)
+        if info.file_size > MAX_MEMBER_BYTES:
+            raise bad(f"member {info.filename!r} declares {info.file_size} bytes: at most {MAX_MEMBER_BYTES}")
+        total += info.file_size
+    if total > MAX_TOTAL_BYTES:
+        raise bad(f"members declare {total} bytes in all: at most {MAX_TOTAL_BYTES}")
