@@ -29,12 +29,30 @@ COMMANDS: list[tuple[str, str]] = [
 from controller.errors import UsageError  # noqa: E402  (re-exported for the subcommands)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with errors on one line (``piezohil CMD: error: ...``, exit 2): the usage block is one
+    ``--help`` away and a script reading stderr gets the problem, not the synopsis."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError, version as v
+
+    try:
+        return v("piezohil")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        return "unknown (not installed)"
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="piezohil",
         description="MIMSC active vibration control of piezo-actuated beams, with a plant emulator "
         "and CAN/serial hardware-in-the-loop runtime.",
     )
+    parser.add_argument("--version", action="version", version=f"piezohil {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, module in COMMANDS:
@@ -56,6 +74,19 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:
+        # The reader went away (``piezohil ... | head -1``): stop quietly. Point stdout at /dev/null
+        # so the interpreter's final flush does not raise again; 141 = 128 + SIGPIPE, as a shell
+        # reports a tool killed by the pipe.
+        import os
+
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
+    except KeyboardInterrupt:
+        return 130
     except Exception as exc:
         # Rig and design errors are the user's: one line, exit 2. Their classes are looked up only
         # if their modules were loaded, so a bench deployment (`control design.npz`) never imports
@@ -66,12 +97,13 @@ def main(argv: list[str] | None = None) -> int:
                 user.append(getattr(sys.modules[module], name))
         if not isinstance(exc, tuple(user)):
             raise
-        print(f"piezohil {args.command}: error: {exc}", file=sys.stderr)
+        print(f"piezohil {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
-    except BrokenPipeError:
-        return 0
+
+
+def one_line(exc: BaseException) -> str:
+    """An error message on one line (a wrapped library message can hold newlines)."""
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":

@@ -13,24 +13,26 @@ import signal
 import sys
 import time
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("control", help="run the real-time controller on a link")
     p.add_argument("rig", help="rig file, built-in rig name, or a design file (.npz) from `piezohil design`")
     p.add_argument("--link", required=True, metavar="URL",
                    help="link URL: serial:///dev/pts/N (an emulator's pty), can://socketcan/vcan0, ...")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate when designing from a rig")
-    p.add_argument("--duration", type=float, default=math.inf, metavar="S", help="stop after S seconds")
+    p.add_argument("--rate", type=argtypes.rate_hz(), default=None, metavar="HZ", help="loop rate when designing from a rig")
+    p.add_argument("--duration", type=argtypes.seconds(), default=math.inf, metavar="S", help="stop after S seconds")
     p.add_argument("--rrd", metavar="FILE", help="save the log to this .rrd")
     p.add_argument("--spawn-viewer", action="store_true", help="open the rerun viewer and stream to it")
     p.add_argument("--recording-id", metavar="ID", help="rerun recording id (share the emulator's)")
-    p.add_argument("--impulse", type=float, default=None, metavar="N",
+    p.add_argument("--impulse", type=argtypes.number(-10.0, 10.0, unit="N"), default=None, metavar="N",
                    help="ask the emulator for an impulse of N newtons at the rig's excitation node on start")
     p.add_argument("--no-control", action="store_true", help="arm and estimate but command 0 V")
     p.add_argument("--force", action="store_true", help="arm even when the stability check fails")
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
-    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
-    p.add_argument("--spin-us", type=float, default=60.0, metavar="US",
+    p.add_argument("--cpu", type=argtypes.count(0, 4095), default=None, help="pin the loop to this CPU")
+    p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=60.0, metavar="US",
                    help="spin this long before each deadline instead of sleeping (default 60)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--faults", metavar="SPEC", default=None,
@@ -71,6 +73,8 @@ def run(args) -> int:
     from controller.commands.linkopen import open_cli_link
     from firmware_protocol.messages import CommandCode
 
+    if args.rrd:
+        argtypes.check_output(args.rrd, "--rrd")
     try:
         d = load_design(args.rig, args.rate)
     except DesignFileError as exc:

@@ -21,15 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import argtypes
+
 RIG = "steel-cantilever"
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="the main job: emulator + controller, impulse with control off then on")
     p.add_argument("--link", default="auto", help="auto (SocketCAN vcan0 if up, else a pty), pty, or a CAN URL")
-    p.add_argument("--duration", type=float, default=0.6, metavar="S",
+    p.add_argument("--duration", type=argtypes.seconds(600.0), default=0.6, metavar="S",
                    help="seconds recorded after each impulse (default 0.6)")
-    p.add_argument("--settle", type=float, default=1.0, metavar="S",
+    p.add_argument("--settle", type=argtypes.seconds(600.0), default=1.0, metavar="S",
                    help="seconds of control between the two impulses, to calm the beam (default 1)")
     p.add_argument("--rig", default=RIG, help=f"rig (default the built-in {RIG})")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")

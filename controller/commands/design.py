@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import json
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("design", help="build the runtime controller's arrays from a rig and save them")
     p.add_argument("rig", help="rig file (TOML) or built-in rig name")
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="design file to write (.npz)")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default [control] rate)")
+    p.add_argument("--rate", type=argtypes.rate_hz(), default=None, metavar="HZ", help="loop rate (default [control] rate)")
     p.add_argument("--json", action="store_true", help="print the design's summary as JSON")
     p.set_defaults(func=run)
 
@@ -43,6 +45,7 @@ def run(args) -> int:
     from controller import runtime_design as rd
     from plant_emulator import rig as rigmod
 
+    argtypes.check_output(args.output, "-o/--output")
     r = rigmod.load(args.rig)
     d = rd.build(r, args.rate)
     d.meta["clamp_v"] = d.clamp.tolist()

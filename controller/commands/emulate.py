@@ -13,24 +13,26 @@ import math
 import os
 import signal
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("emulate", help="run the plant emulator (amplifier + beam + sensors) on a link")
     p.add_argument("rig", help="rig file (TOML) or built-in rig name")
     p.add_argument("--link", default=None, metavar="URL",
                    help="link URL: pty, auto, can://INTERFACE/CHANNEL, serial://DEVICE (default: the rig's)")
-    p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
+    p.add_argument("--rate", type=argtypes.rate_hz(), default=0.0, metavar="HZ",
                    help="step rate (default: [emulator].rate, else [control].rate)")
-    p.add_argument("--duration", type=float, default=math.inf, metavar="S",
+    p.add_argument("--duration", type=argtypes.seconds(), default=math.inf, metavar="S",
                    help="stop after S seconds of device time (default: until SIGINT/SIGTERM)")
     p.add_argument("--no-schedule", action="store_true",
                    help="do not run the rig's [excitation] at start; only excite on command")
-    p.add_argument("--spin-us", type=float, default=100.0, metavar="US",
+    p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=100.0, metavar="US",
                    help="spin this long before each deadline instead of sleeping (default 100)")
     p.add_argument("--realtime", action="store_true",
                    help="ask for SCHED_FIFO, locked memory (and --cpu pinning); reported in the ready line")
-    p.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority with --realtime (default 50)")
-    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    p.add_argument("--priority", type=argtypes.count(1, 99), default=50, help="SCHED_FIFO priority with --realtime (default 50)")
+    p.add_argument("--cpu", type=argtypes.count(0, 4095), default=None, help="pin the loop to this CPU")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write the ground truth to this .rrd")
     p.add_argument("--recording-id", default=None, metavar="ID",
                    help="rerun recording id (share the controller's); without --rrd, stream to a viewer")
@@ -84,6 +86,8 @@ def run(args) -> int:
     from plant_emulator import rig as rigmod
     from plant_emulator.emulator import Emulator, Options, serve
 
+    if args.rrd:
+        argtypes.check_output(args.rrd, "--rrd")
     r = rigmod.load(args.rig)
     if args.duration <= 0:
         raise UsageError("--duration must be positive")

@@ -9,10 +9,16 @@ def open_cli_link(url: str, role: str, node: int, faults: str | None = None):
     from controller.errors import UsageError
     from firmware_protocol.links import open_link
 
+    _check_url(url)
     try:
         link = open_link(url, role=role, node=node)
-    except (ValueError, OSError) as exc:
-        raise UsageError(f"cannot open link {url!r}: {exc}") from None
+    except Exception as exc:
+        # ValueError/OSError from our links and pyserial; python-can's CanError family
+        # (CanInterfaceNotImplementedError for an unknown interface, CanInitializationError for a
+        # port that is not an adapter) is the user's too: one line, exit 2.
+        if not (isinstance(exc, (ValueError, OSError)) or _is_can_error(exc)):
+            raise
+        raise UsageError(f"cannot open link {url!r}: {type(exc).__name__}: {exc}") from None
     if faults:
         from firmware_protocol import faults as faultmod
 
@@ -22,3 +28,34 @@ def open_cli_link(url: str, role: str, node: int, faults: str | None = None):
             link.close()
             raise UsageError(f"--faults: {exc}") from None
     return link
+
+
+def _is_can_error(exc: BaseException) -> bool:
+    import sys
+
+    can = sys.modules.get("can")
+    return can is not None and isinstance(exc, can.CanError)
+
+
+def _check_url(url: str) -> None:
+    """What python-can reports only as "could not create or configure socket"."""
+    import ipaddress
+
+    from controller.errors import UsageError
+    from firmware_protocol.links.url import parse_can_url
+
+    if not url.startswith("can://"):
+        return
+    try:
+        interface, channel, _ = parse_can_url(url)
+    except ValueError as exc:
+        raise UsageError(f"cannot open link {url!r}: {exc}") from None
+    if interface == "udp_multicast" and channel:
+        try:
+            addr = ipaddress.ip_address(channel)
+        except ValueError:
+            raise UsageError(f"link {url!r}: udp_multicast needs a multicast group address as its channel "
+                             f"(e.g. 239.74.163.2), got {channel!r}") from None
+        if not addr.is_multicast:
+            raise UsageError(f"link {url!r}: {channel} is not a multicast address (224.0.0.0/4 or ff00::/8); "
+                             "udp_multicast needs a group, e.g. 239.74.163.2")

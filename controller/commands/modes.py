@@ -5,11 +5,13 @@ import json
 
 import numpy as np
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("modes", help="natural frequencies and mode shapes of a rig")
     p.add_argument("rig", help="rig file (TOML) or built-in rig name (see `piezohil rig --list x`)")
-    p.add_argument("--modes", type=int, default=None, metavar="K", help="show the lowest K modes")
+    p.add_argument("--modes", type=argtypes.count(1, 2002), default=None, metavar="K", help="show the lowest K modes")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run)
 

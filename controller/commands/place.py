@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import json
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("place", help="optimal actuator placement (univariate search, eq. 25)")
     p.add_argument("rig", help="rig file or built-in name; its first actuator is the prototype")
-    p.add_argument("--actuators", "-n", type=int, required=True, help="number of actuators to place")
-    p.add_argument("--start", type=int, nargs="+", metavar="E",
+    p.add_argument("--actuators", "-n", type=argtypes.count(1, 64), required=True, help="number of actuators to place")
+    p.add_argument("--start", type=argtypes.count(1, 500), nargs="+", metavar="E",
                    help="one starting placement (default: the first N, the last N and N spread elements)")
     p.add_argument("--exhaustive", action="store_true", help="also try every placement and compare")
     p.add_argument("--json", action="store_true", help="machine-readable output")

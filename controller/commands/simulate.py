@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import json
 
+from controller import argtypes
+
+MAX_SIM_BYTES = 2 << 30  #: state history of one simulate run
+
 
 def register(sub) -> None:
     p = sub.add_parser("simulate", help="offline controlled and uncontrolled simulation, indices U_d, U_c, U_E")
@@ -10,10 +14,10 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plot", metavar="FILE.png", help="write the time histories (paper style)")
     p.add_argument("--law", choices=["mimsc", "imsc", "pinv"], help="override [control] law")
-    p.add_argument("--weighting", "-R", type=float, help="override [control] weighting R")
-    p.add_argument("--horizon", type=float, help="override [control] horizon [s]")
-    p.add_argument("--interval", type=float, help="override the time-sharing interval [s]")
-    p.add_argument("--damping", type=float, help="override the modal damping ratio of the plant")
+    p.add_argument("--weighting", "-R", type=argtypes.number(1e-6, 1e6), help="override [control] weighting R")
+    p.add_argument("--horizon", type=argtypes.number(1e-3, 100.0, unit="s"), help="override [control] horizon [s]")
+    p.add_argument("--interval", type=argtypes.number(0.0, 10.0, lo_open=True, unit="s"), help="override the time-sharing interval [s]")
+    p.add_argument("--damping", type=argtypes.number(0.0, 0.99), help="override the modal damping ratio of the plant")
     p.add_argument("--skip-singular", action="store_true",
                    help="leave singular time-sharing windows out of the cycle instead of refusing")
     p.set_defaults(func=run)
@@ -36,10 +40,18 @@ def run(args) -> int:
     from controller.cli import UsageError
     from plant_emulator import rig as rigmod
 
+    if args.plot:
+        argtypes.check_output(args.plot, "--plot")
     r = overrides(rigmod.load(args.rig), args)
     if r.control.weighting <= 0 or r.control.horizon <= 0:
         raise UsageError("--weighting and --horizon must be positive")
     s = offline.setup(r, skip_singular=args.skip_singular)
+    # The batched simulation holds every state of every step of both runs: bound it before allocating.
+    need = 2 * (s.horizon / s.dt) * 2 * s.plant.n_modes * 8
+    if need > MAX_SIM_BYTES:
+        raise UsageError(f"the simulation would hold {need / 2**30:.3g} GiB ({s.horizon:g} s in steps of "
+                         f"{s.dt:.3g} s, {s.plant.n_modes} modes): at most {MAX_SIM_BYTES / 2**30:g} GiB; shorten "
+                         "--horizon, or set [control] step or plant_modes")
     u, c = offline.run_pair(s)
     out = indices.summary(c)
     out.update({

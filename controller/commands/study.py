@@ -16,6 +16,9 @@ def register(sub) -> None:
 def run(args) -> int:
     from controller import study
 
+    from controller.argtypes import check_output
+
+    check_output(args.out, "--out", directory=True)  # before a study of many seconds
     tables, secs = study.run(Path(args.out), figures=not args.no_figures, progress=not args.quiet)
     if not args.quiet:
         for t in tables:
