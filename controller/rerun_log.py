@@ -5,10 +5,17 @@ thread takes whole batches every ``period`` seconds and sends them with ``rr.sen
 timeline ``t`` (device time of the sample, seconds), which the emulator's ground truth shares.
 If the sender falls a whole ring behind, the oldest rows are overwritten and counted as dropped.
 
-Entity paths (the README lists them): ``/controller/sensors`` (readings, m/m or m),
-``/controller/modal/estimated`` (observer's modal coordinates U), ``/controller/voltage/commanded``
-and ``/controller/voltage/sent`` (V, before and after the clamp), ``/controller/window``,
-``/controller/timing/lateness_us``, ``/controller/timing/compute_us``.
+What a user reads (the README lists it): entities carry their unit in the name and are grouped by
+quantity, so each view has one unit on its y axis:
+``/controller/sensors/strain_ue`` (microstrain), ``/controller/sensors/displacement_um`` (um),
+``/controller/modal/q`` and ``/controller/modal/qdot`` (the observer's estimate of the modal
+coordinates [sqrt(kg) m] and their rates [sqrt(kg) m/s], series "q1 estimated", "q1' estimated"),
+``/controller/voltage/commanded`` and ``/controller/voltage/sent`` (V, before and after the clamp,
+series "commanded (el. 1)", "sent (el. 1)"), ``/controller/window``,
+``/controller/timing/lateness_us``, ``/controller/timing/compute_us``, ``/controller/timing/period_us``
+(the deadline: one period), and ``/events`` (a text log: arm, impulse, control on/off, clamp
+onsets, gaps, faults). A gap in the rows (missed cycles) is marked with a rerun ``Clear`` one period
+after the last row, which rerun's plots draw as a break, not a ramp.
 """
 from __future__ import annotations
 
@@ -19,61 +26,101 @@ from pathlib import Path
 import numpy as np
 
 PATHS = {
-    "sensors": "controller/sensors",
-    "modal": "controller/modal/estimated",
+    "strain": "controller/sensors/strain_ue",
+    "disp": "controller/sensors/displacement_um",
+    "q": "controller/modal/q",
+    "qd": "controller/modal/qdot",
     "v_cmd": "controller/voltage/commanded",
     "v_sent": "controller/voltage/sent",
     "window": "controller/window",
     "late": "controller/timing/lateness_us",
     "compute": "controller/timing/compute_us",
+    "period": "controller/timing/period_us",
 }
+EVENTS = "events"
+#: a step in device time above this many periods is a gap (missed cycles)
+GAP_PERIODS = 1.5
 
 
-def blueprint(n_modes: int):
-    """A layout that opens on the useful plots: sensors, voltages, modal coordinates, timing,
-    and the emulator's ground truth when it shares the recording."""
+def blueprint(n_modes: int = 0):
+    """The layout: one unit per view, every time axis linked (the cursor sits at the same time in
+    each), measured beside true, estimated beside true; events and the safety state at the bottom."""
     import rerun.blueprint as rrb
+
+    def ts(name, contents, agg=None):
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents,
+                                  axis_x=rrb.TimeAxis(link="LinkToGlobal"),
+                                  plot_legend=rrb.PlotLegend(visible=True))
 
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin="/controller/sensors", name="sensor readings"),
-                rrb.TimeSeriesView(origin="/plant", name="ground truth (emulator)"),
+                ts("tip deflection: measured vs true [um]",
+                   ["/controller/sensors/displacement_um", "/plant/deflection_um"]),
+                ts("strain [microstrain]", ["/controller/sensors/strain_ue"]),
             ),
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin="/controller/voltage", name="voltages (commanded, sent)"),
-                rrb.TimeSeriesView(origin="/controller/modal", name=f"estimated modal coordinates ({n_modes})"),
+                ts("voltage: commanded / sent / applied [V]",
+                   ["/controller/voltage/commanded", "/controller/voltage/sent", "/plant/voltage/applied"]),
+                ts("external load [N]", ["/plant/excitation/force_n"]),
             ),
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin="/controller/timing", name="loop timing (us)"),
-                rrb.TimeSeriesView(origin="/controller/window", name="time-sharing window"),
+                ts("modal q: estimated vs true [sqrt(kg) m]", ["/controller/modal/q", "/plant/modal/q"]),
+                ts("modal q': estimated vs true [sqrt(kg) m/s]", ["/controller/modal/qdot", "/plant/modal/qdot"]),
             ),
+            rrb.Horizontal(
+                ts("loop timing [us] (deadline: one period)", ["/controller/timing/**"]),
+                ts("time-sharing window", ["/controller/window"]),
+            ),
+            rrb.Horizontal(
+                rrb.StateTimelineView(name="amplifier safety state", origin="/", contents=["/plant/safety/state"],
+                                      time_view=rrb.TimeAxis(link="LinkToGlobal")),
+                rrb.TextLogView(name="events", origin="/events"),
+            ),
+            row_shares=[3, 2, 2, 2, 1],
         ),
         collapse_panels=True,
     )
 
 
+def _sensor_label(kind: str, place) -> str:
+    return f"strain el. {place}" if kind == "strain" else f"measured y node {place}"
+
+
 class RingLog:
-    """Ring buffer of loop rows plus the thread that ships them to rerun."""
+    """Ring buffer of loop rows plus the thread that ships them to rerun.
+
+    ``sensor_kinds`` ("strain"/"displacement" per input) splits the readings by unit;
+    ``sensor_names`` and ``output_names`` label the series (defaults from the kinds);
+    ``period_s`` is the loop period (the deadline line and gap detection)."""
 
     def __init__(self, n_inputs: int, n_states: int, n_outputs: int, *, rrd: str | Path | None = None,
                  recording_id: str | None = None, spawn: bool = False, capacity: int = 1 << 16,
-                 period: float = 0.1, sensor_names: list[str] | None = None, output_names: list[str] | None = None):
+                 period: float = 0.1, sensor_names: list[str] | None = None, output_names: list[str] | None = None,
+                 sensor_kinds: list[str] | None = None, period_s: float | None = None):
         import rerun as rr
 
         self.rr = rr
         self.n_modes = n_states // 2
         self.recording_id = recording_id or str(uuid.uuid4())
         self.rec = rr.RecordingStream("piezohil", recording_id=self.recording_id)
+        self.sink = None  # what the recording goes to, for the summary
+        self.note = None  # a one-line note (e.g. the viewer could not be spawned)
         bp = blueprint(self.n_modes)
         if rrd:
             self.rec.save(str(rrd), default_blueprint=bp)
+            self.sink = str(rrd)
         elif spawn:
-            self.rec.spawn(default_blueprint=bp)
+            self.sink = self._spawn_or_fallback(bp)
         self.cap = capacity
+        self.period_s = period_s
+        kinds = list(sensor_kinds or ["strain"] * n_inputs)
+        self.i_strain = [i for i, k in enumerate(kinds) if k == "strain"]
+        self.i_disp = [i for i, k in enumerate(kinds) if k != "strain"]
         self.t_us = np.zeros(capacity, np.int64)
         self.sensors = np.zeros((capacity, n_inputs))
         self.modal = np.zeros((capacity, self.n_modes))
+        self.modal_rate = np.zeros((capacity, self.n_modes))
         self.v_cmd = np.zeros((capacity, n_outputs))
         self.v_sent = np.zeros((capacity, n_outputs))
         self.window = np.zeros((capacity, 1))
@@ -82,22 +129,35 @@ class RingLog:
         self.written = 0  # rows written (monotonic); only the loop writes it
         self.sent = 0  # rows sent; only the sender writes it
         self.dropped = 0
+        self.gaps = 0  # gaps marked
+        self.error: str | None = None
         self._wrap_base = 0  # device-time unwrapping of the u32 microsecond clock
         self._last_us = None
+        self._last_sent_t = None  # device time [s] of the last row shipped
+        self._clamping = np.zeros(n_outputs, bool)
+        self._events: list[tuple[float | None, str, str]] = []
+        self._ev_lock = threading.Lock()
         self.period = period
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rerun-log", daemon=True)
-        names = {
-            PATHS["sensors"]: sensor_names or [f"input {i + 1}" for i in range(n_inputs)],
-            PATHS["modal"]: [f"U{i + 1}" for i in range(self.n_modes)],
-            PATHS["v_cmd"]: output_names or [f"output {j + 1}" for j in range(n_outputs)],
-            PATHS["v_sent"]: output_names or [f"output {j + 1}" for j in range(n_outputs)],
-            PATHS["window"]: ["window"],
-            PATHS["late"]: ["lateness"],
-            PATHS["compute"]: ["compute"],
+        sn = sensor_names or [_sensor_label(k, i + 1) for i, k in enumerate(kinds)]
+        on = output_names or [f"output {j + 1}" for j in range(n_outputs)]
+        MM, OFF, MAX = "MinMax", "Off", "Max"  # peaks drawn as they are; steps not averaged
+        styles = {
+            PATHS["strain"]: ([sn[i] for i in self.i_strain], MM),
+            PATHS["disp"]: ([sn[i] for i in self.i_disp], MM),
+            PATHS["q"]: ([f"q{i + 1} estimated" for i in range(self.n_modes)], MM),
+            PATHS["qd"]: ([f"q{i + 1}' estimated" for i in range(self.n_modes)], MM),
+            PATHS["v_cmd"]: ([f"commanded ({x})" for x in on], MM),
+            PATHS["v_sent"]: ([f"sent ({x})" for x in on], MM),
+            PATHS["window"]: (["window"], OFF),
+            PATHS["late"]: (["lateness"], MAX),
+            PATHS["compute"]: (["compute"], MAX),
+            PATHS["period"]: (["deadline (one period)"], OFF),
         }
-        for path, ns in names.items():
-            rr.log(path, rr.SeriesLines(names=ns), static=True, recording=self.rec)
+        for path, (ns, agg) in styles.items():
+            if ns:
+                rr.log(path, rr.SeriesLines(names=ns, aggregation_policy=agg), static=True, recording=self.rec)
         # The sender thread competes with the loop for the GIL; a short switch interval (the default
         # is 5 ms) bounds how long it can hold the loop off.
         import sys
@@ -105,6 +165,32 @@ class RingLog:
         self._old_switch = sys.getswitchinterval()
         sys.setswitchinterval(min(self._old_switch, 1e-4))
         self._thread.start()
+
+    @classmethod
+    def for_design(cls, d, **kw) -> "RingLog":
+        """A log labelled from a design's metadata (sensor kinds and places, actuator elements)."""
+        meta = d.meta
+        kinds = list(meta["sensor_kinds"])
+        return cls(d.n_inputs, d.n_states, d.n_outputs, sensor_kinds=kinds,
+                   sensor_names=[_sensor_label(k, p) for k, p in zip(kinds, meta["sensor_places"])],
+                   output_names=[f"el. {e}" for e in meta["actuator_elements"]], period_s=d.dt, **kw)
+
+    def _spawn_or_fallback(self, bp) -> str:
+        """Spawn a viewer; with no display (or no viewer) write ``piezohil-<id>.rrd`` instead."""
+        import os
+
+        if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+            try:
+                self.rec.spawn(default_blueprint=bp)
+                return "viewer"
+            except Exception as exc:  # no viewer binary, cannot start: fall back below
+                why = f"the viewer did not start ({type(exc).__name__})"
+        else:
+            why = "no display (DISPLAY/WAYLAND_DISPLAY unset)"
+        path = Path(f"piezohil-{self.recording_id[:8]}.rrd").resolve()
+        self.rec.save(str(path), default_blueprint=bp)
+        self.note = f"--spawn-viewer: {why}; writing {path} instead (open it with `rerun {path}`)"
+        return str(path)
 
     def row(self, device_time_us: int, readings, x, v_cmd, v_sent, window: int, late_ns: int,
             compute_ns: int) -> None:
@@ -114,9 +200,11 @@ class RingLog:
             self._wrap_base += 1 << 32
         self._last_us = device_time_us
         i = self.written % self.cap
+        n = self.n_modes
         self.t_us[i] = self._wrap_base + device_time_us
         self.sensors[i] = readings
-        self.modal[i] = x[: self.n_modes]
+        self.modal[i] = x[:n]
+        self.modal_rate[i] = x[n:2 * n]
         self.v_cmd[i] = v_cmd
         self.v_sent[i] = v_sent
         self.window[i, 0] = window + 1
@@ -124,12 +212,26 @@ class RingLog:
         self.compute[i, 0] = compute_ns * 1e-3
         self.written += 1
 
+    def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
+        """A text event at device time ``t`` [s] (default: the newest row's). Not for the loop."""
+        if t is None and self.written:
+            t = self.t_us[(self.written - 1) % self.cap] * 1e-6
+        with self._ev_lock:
+            self._events.append((t, text, level))
+
     def _run(self) -> None:
         while not self._stop.wait(self.period):
             self._ship()
         self._ship()
 
     def _ship(self) -> None:
+        try:
+            self._ship_rows()
+            self._ship_events()
+        except Exception as exc:  # a full disk or a closed viewer must not take the loop down
+            self.error = self.error or f"{type(exc).__name__}: {exc}"
+
+    def _ship_rows(self) -> None:
         w = self.written
         r = self.sent
         if w - r > self.cap:  # lapped: the oldest rows are gone
@@ -139,21 +241,83 @@ class RingLog:
             return
         idx = np.arange(r, w) % self.cap
         rr, rec = self.rr, self.rec
-        t = rr.TimeColumn("t", duration=self.t_us[idx] * 1e-6)
-        for key in ("sensors", "modal", "v_cmd", "v_sent", "window", "late", "compute"):
-            rr.send_columns(PATHS[key], indexes=[t], columns=rr.Scalars.columns(scalars=getattr(self, key)[idx]),
-                            recording=rec)
+        tt = self.t_us[idx] * 1e-6
+        t = rr.TimeColumn("t", duration=tt)
+        s = self.sensors[idx]
+        cols = {
+            PATHS["strain"]: s[:, self.i_strain] * 1e6,
+            PATHS["disp"]: s[:, self.i_disp] * 1e6,
+            PATHS["q"]: self.modal[idx],
+            PATHS["qd"]: self.modal_rate[idx],
+            PATHS["v_cmd"]: self.v_cmd[idx],
+            PATHS["v_sent"]: self.v_sent[idx],
+            PATHS["window"]: self.window[idx],
+            PATHS["late"]: self.late[idx],
+            PATHS["compute"]: self.compute[idx],
+        }
+        if self.period_s:
+            cols[PATHS["period"]] = np.full((len(idx), 1), self.period_s * 1e6)
+        for path, values in cols.items():
+            if values.shape[1]:
+                rr.send_columns(path, indexes=[t], columns=rr.Scalars.columns(scalars=values), recording=rec)
+        self._mark(tt, idx)
         self.sent = w
 
+    def _mark(self, tt: np.ndarray, idx: np.ndarray) -> None:
+        """Gaps (a Clear one period after the last row before each) and clamp onsets (events)."""
+        rr, rec = self.rr, self.rec
+        if self.period_s:
+            prev = np.concatenate([[self._last_sent_t if self._last_sent_t is not None else tt[0]], tt[:-1]])
+            jump = np.flatnonzero(tt - prev > GAP_PERIODS * self.period_s)
+            if jump.size:
+                gap_t = prev[jump] + self.period_s
+                clear = rr.TimeColumn("t", duration=gap_t)
+                for path in PATHS.values():
+                    rr.send_columns(path, indexes=[clear],
+                                    columns=rr.Clear.columns(is_recursive=[False] * jump.size), recording=rec)
+                self.gaps += int(jump.size)
+        self._last_sent_t = float(tt[-1])
+        clamped = np.abs(self.v_cmd[idx] - self.v_sent[idx]) > 1e-9
+        for j in range(clamped.shape[1]):
+            col = np.concatenate([[self._clamping[j]], clamped[:, j]])
+            on = np.flatnonzero(~col[:-1] & col[1:])
+            for k in on[:20]:  # a few per batch is enough to see where the clamp acted
+                self.event(f"clamp acts on output {j + 1}: {self.v_cmd[idx[k], j]:.1f} V commanded, "
+                           f"{self.v_sent[idx[k], j]:.1f} V sent", "WARN", float(tt[k]))
+            self._clamping[j] = bool(col[-1])
+
+    def _ship_events(self) -> None:
+        with self._ev_lock:
+            evs, self._events = self._events, []
+        evs = [e for e in evs]
+        if not evs:
+            return
+        rr = self.rr
+        t0 = self._last_sent_t or 0.0
+        times = [t if t is not None else t0 for t, _, _ in evs]
+        rr.send_columns(EVENTS, indexes=[rr.TimeColumn("t", duration=times)],
+                        columns=rr.TextLog.columns(text=[e[1] for e in evs], level=[e[2] for e in evs]),
+                        recording=self.rec)
+
     def close(self, timeout: float = 10.0) -> dict:
-        """Stop the sender, ship the rest, flush; returns counts."""
+        """Stop the sender, ship the rest, flush; returns counts (and ``error`` if the sink failed:
+        the run itself is unaffected)."""
         import sys
 
         self._stop.set()
         self._thread.join(timeout)
         sys.setswitchinterval(self._old_switch)
         try:
-            self.rec.flush(timeout_sec=timeout)
-        except TypeError:  # older signature
-            self.rec.flush()
-        return {"rows": self.written, "sent": self.sent, "dropped": self.dropped}
+            try:
+                self.rec.flush(timeout_sec=timeout)
+            except TypeError:  # older signature
+                self.rec.flush()
+        except Exception as exc:
+            self.error = self.error or f"{type(exc).__name__}: {exc}"
+        out = {"rows": self.written, "sent": self.sent, "dropped": self.dropped, "gaps": self.gaps,
+               "sink": self.sink}
+        if self.error:
+            out["error"] = self.error
+        if self.note:
+            out["note"] = self.note
+        return out

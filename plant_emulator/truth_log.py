@@ -5,14 +5,19 @@ ring buffer, no allocation, no rerun call. A :class:`TruthLog` thread wakes ever
 ``period`` s, takes the rows written since, and sends them as columns (``rr.send_columns``) on
 the timeline ``t`` (duration: device time in seconds, the controller's timeline too).
 
-Entities (all under ``/plant``; ``[unit]``):
-- ``/plant/y``: true deflection at every rig node [m] (one series per node, "node 1".. "node N")
+Entities (all under ``/plant``; the unit is in the name where it is not SI-obvious):
+- ``/plant/deflection_um``: true deflection at every rig node [um] ("true y node 1".. "true y node
+  N"; only the nodes with a displacement sensor, and the load's node, are visible by default)
 - ``/plant/modal/q``, ``/plant/modal/qdot``: truth-model modal coordinates and their rates, the
-  lowest ``log_modes`` modes [sqrt(kg) m, sqrt(kg) m/s] (the truth model's modes: with a refined
-  or perturbed truth they are not the design model's)
-- ``/plant/voltage/applied``: amplifier output per actuator [V]
-- ``/plant/excitation/force``: total external force on the beam [N]
-- ``/plant/safety/state``: amplifier state (0 IDLE, 1 ARMED, 2 FAULT, 3 ESTOP)
+  lowest ``log_modes`` modes [sqrt(kg) m, sqrt(kg) m/s], series "q1 true", "q1' true" (the truth
+  model's modes: with a refined or perturbed truth they are not exactly the design model's)
+- ``/plant/voltage/applied``: amplifier output per actuator [V] ("applied (el. E)")
+- ``/plant/excitation/force_n``: total external force on the beam [N]
+- ``/plant/safety/state``: amplifier state as a state timeline (IDLE, ARMED, FAULT, ESTOP), one
+  entry per change
+
+Every served step is logged (full rate); steps the loop skipped are marked as gaps (a rerun
+``Clear`` one step after the last row), which the plots draw as breaks, not ramps.
 
 Share a recording with the controller by giving both the same ``recording_id`` (application
 id "piezohil"); each process writes its own sink (``.rrd`` file or a viewer over gRPC) and
@@ -26,6 +31,10 @@ import numpy as np
 
 APP_ID = "piezohil"
 RING = 1 << 15  #: rows (6.5 s at 5 kHz): the sender has that long to catch up
+
+
+ENTITIES = ["/plant/deflection_um", "/plant/modal/q", "/plant/modal/qdot", "/plant/voltage/applied",
+            "/plant/excitation/force_n", "/plant/safety/state"]
 
 
 class Recorder:
@@ -79,6 +88,9 @@ class TruthLog:
         self.dropped_rows = 0
         self.batches = 0
         self.error: str | None = None
+        self.gaps = 0
+        self._last_t: float | None = None
+        self._last_state: float | None = None
         self._read = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="truth-log", daemon=True)
@@ -87,16 +99,24 @@ class TruthLog:
     def _styles(self) -> None:
         rr, rec = self.rr, self.rec
         nodes = self.Y.shape[0]
-        rr.log("/plant/y", rr.SeriesLines(names=[f"node {k}" for k in range(1, nodes + 1)]), static=True,
-               recording=rec)
-        for path in ("/plant/modal/q", "/plant/modal/qdot"):
-            rr.log(path, rr.SeriesLines(names=[f"mode {k}" for k in range(1, self.n_log + 1)]), static=True,
-                   recording=rec)
-        rr.log("/plant/voltage/applied", rr.SeriesLines(names=[f"actuator {a.element}" for a in
-                                                               self.emu.rig.beam.actuators]),
+        rig = self.emu.rig
+        shown = {s.node for s in rig.sensors if s.kind == "displacement"} | {rig.excitation_node}
+        rr.log("/plant/deflection_um", rr.SeriesLines(names=[f"true y node {k}" for k in range(1, nodes + 1)],
+                                                      visible_series=[k in shown for k in range(1, nodes + 1)],
+                                                      aggregation_policy="MinMax"),
                static=True, recording=rec)
-        rr.log("/plant/excitation/force", rr.SeriesLines(names=["force"]), static=True, recording=rec)
-        rr.log("/plant/safety/state", rr.SeriesLines(names=["state"]), static=True, recording=rec)
+        rr.log("/plant/modal/q", rr.SeriesLines(names=[f"q{k} true" for k in range(1, self.n_log + 1)],
+                                                aggregation_policy="MinMax"), static=True, recording=rec)
+        rr.log("/plant/modal/qdot", rr.SeriesLines(names=[f"q{k}' true" for k in range(1, self.n_log + 1)],
+                                                   aggregation_policy="MinMax"), static=True, recording=rec)
+        rr.log("/plant/voltage/applied", rr.SeriesLines(names=[f"applied (el. {a.element})" for a in
+                                                               rig.beam.actuators], aggregation_policy="MinMax"),
+               static=True, recording=rec)
+        rr.log("/plant/excitation/force_n", rr.SeriesLines(names=["force on the beam"], aggregation_policy="MinMax"),
+               static=True, recording=rec)
+        rr.log("/plant/safety/state", rr.StateConfiguration(
+            values=["IDLE", "ARMED", "FAULT", "ESTOP"],
+            colors=[0x9E9E9EFF, 0x4CAF50FF, 0xEF5350FF, 0xB71C1CFF]), static=True, recording=rec)
 
     def start(self) -> None:
         self._thread.start()
@@ -118,30 +138,54 @@ class TruthLog:
         t = rec.t[idx]
         rr = self.rr
         cols = {
-            "/plant/y": rec.q[idx] @ self.Y.T,
+            "/plant/deflection_um": (rec.q[idx] @ self.Y.T) * 1e6,
             "/plant/modal/q": rec.q[idx, : self.n_log],
             "/plant/modal/qdot": rec.qd[idx],
             "/plant/voltage/applied": rec.volts[idx],
-            "/plant/excitation/force": rec.force[idx, None],
-            "/plant/safety/state": rec.state[idx, None],
+            "/plant/excitation/force_n": rec.force[idx, None],
         }
+        state = rec.state[idx].copy()
         # Rows may have been overwritten while we copied: keep only those still valid.
         lost = rec.written - rec.ring - r
         if lost > 0:
             keep = slice(lost, None)
             t = t[keep]
             cols = {k: v[keep] for k, v in cols.items()}
+            state = state[keep]
             self.dropped_rows += lost
         try:
-            index = [rr.TimeColumn("t", duration=t)]
-            for path, values in cols.items():
-                rr.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values),
-                                recording=self.rec)
-        except Exception as exc:  # logging must never take the emulator down
-            self.error = f"{type(exc).__name__}: {exc}"
+            if len(t):
+                index = [rr.TimeColumn("t", duration=t)]
+                for path, values in cols.items():
+                    rr.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values),
+                                    recording=self.rec)
+                self._marks(t, state, list(cols))
+        except Exception as exc:  # logging must never take the emulator down (a full disk, a closed viewer)
+            self.error = self.error or f"{type(exc).__name__}: {exc}"
         self.sent_rows += len(t)
         self.batches += 1
         self._read = w
+
+    def _marks(self, t: np.ndarray, state: np.ndarray, paths: list[str]) -> None:
+        """Gaps (skipped steps) as Clears, and the safety state where it changes."""
+        from .safety import STATE_NAMES
+
+        rr, dt = self.rr, self.emu.dt
+        prev_t = np.concatenate([[self._last_t if self._last_t is not None else t[0]], t[:-1]])
+        jump = np.flatnonzero(t - prev_t > 1.5 * dt)
+        if jump.size:
+            gap = rr.TimeColumn("t", duration=prev_t[jump] + dt)
+            for path in paths:
+                rr.send_columns(path, indexes=[gap], columns=rr.Clear.columns(is_recursive=[False] * jump.size),
+                                recording=self.rec)
+            self.gaps += int(jump.size)
+        prev_s = np.concatenate([[self._last_state if self._last_state is not None else np.nan], state[:-1]])
+        ch = np.flatnonzero(state != prev_s)
+        if ch.size:
+            rr.send_columns("/plant/safety/state", indexes=[rr.TimeColumn("t", duration=t[ch])],
+                            columns=rr.StateChange.columns(state=[STATE_NAMES.get(int(s), str(s)) for s in state[ch]]),
+                            recording=self.rec)
+        self._last_t, self._last_state = float(t[-1]), float(state[-1])
 
     def stop(self) -> dict:
         """Send what is left, flush the sink; returns what was logged."""
@@ -154,9 +198,8 @@ class TruthLog:
         except Exception as exc:
             self.error = self.error or f"{type(exc).__name__}: {exc}"
         out = {"rrd": self.rrd, "recording_id": str(self.rec.get_recording_id()), "rows": self.sent_rows,
-               "dropped_rows": self.dropped_rows, "batches": self.batches,
-               "entities": ["/plant/y", "/plant/modal/q", "/plant/modal/qdot", "/plant/voltage/applied",
-                            "/plant/excitation/force", "/plant/safety/state"]}
+               "dropped_rows": self.dropped_rows, "batches": self.batches, "gaps": self.gaps,
+               "entities": ENTITIES}
         if self.error:
             out["error"] = self.error
         return out

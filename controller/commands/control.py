@@ -71,6 +71,7 @@ def run(args) -> int:
     from controller.cli import UsageError
     from controller.errors import DesignFileError
     from controller.commands.linkopen import open_cli_link
+    from firmware_protocol.links import LinkClosed
     from firmware_protocol.messages import CommandCode
 
     if args.rrd:
@@ -100,10 +101,9 @@ def run(args) -> int:
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog
 
-        log = RingLog(d.n_inputs, d.n_states, d.n_outputs, rrd=args.rrd, spawn=args.spawn_viewer,
-                      recording_id=args.recording_id,
-                      sensor_names=[f"{k} {p}" for k, p in zip(d.meta["sensor_kinds"], d.meta["sensor_places"])],
-                      output_names=[f"actuator on element {e}" for e in d.meta["actuator_elements"]])
+        log = RingLog.for_design(d, rrd=args.rrd, spawn=args.spawn_viewer, recording_id=args.recording_id)
+        if log.note:  # e.g. no display for --spawn-viewer: the recording goes to a file instead
+            print(f"piezohil control: note: {log.note}", file=sys.stderr)
     granted = None
     if args.realtime or args.cpu is not None:
         from plant_emulator.realtime import realtime
@@ -116,9 +116,14 @@ def run(args) -> int:
     try:
         try:
             ctl.connect()
-        except runtime.ControlError as exc:
-            ctl.safe_stop()
-            raise UsageError(str(exc)) from None
+        except (runtime.ControlError, LinkClosed) as exc:  # LinkClosed: a stale pty (its emulator gone)
+            try:
+                ctl.safe_stop()
+            except LinkClosed:
+                pass
+            what = "the link closed during the handshake (is the emulator on that pty still running?): " \
+                if isinstance(exc, LinkClosed) else ""
+            raise UsageError(f"{what}{exc}") from None
         on_start = None
         if args.impulse:
             ex = d.meta["excitation"]
