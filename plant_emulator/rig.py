@@ -700,3 +700,63 @@ def load(ref: str | Path) -> Rig:
         raise RigError(str(p), "", "is not a file")
     raise RigError(str(ref), "", f"no such rig file, and no built-in rig of that name "
                                  f"(built in: {', '.join(builtin_names())})")
+
+
+# --------------------------------------------------------------------------- writing
+
+def _toml_scalar(v) -> str:
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)  # shortest repr: reads back to the same float
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string is a JSON string for what we write
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_scalar(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_scalar(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def to_toml(rig: Rig) -> str:
+    """The rig as a TOML rig file, defaults filled in, that loads back to the same rig: a starting
+    file for a new rig (``piezohil rig NAME --toml``). Built-in materials are written by name."""
+    d = rig.to_dict()
+
+    def mat(m: dict):
+        try:
+            lib = materials.lookup(m["name"])
+        except KeyError:
+            return m
+        return lib.name if lib.to_dict() == m else m
+
+    lines = [f"# {rig.name}: written by `piezohil rig --toml` from {rig.source or 'a rig'}; every field with its value",
+             "", "[rig]", f"name = {_toml_scalar(rig.name)}", f"description = {_toml_scalar(rig.description)}"]
+
+    def table(name: str, t: dict, many: bool = False) -> None:
+        lines.append("")
+        lines.append(f"[[{name}]]" if many else f"[{name}]")
+        for k, v in t.items():
+            lines.append(f"{k} = {_toml_scalar(v)}")
+
+    b = d["beam"]
+    table("beam", {"width": b["width"], "mass_matrix": b["mass_matrix"]})
+    for s in b["segment"]:
+        table("beam.segment", {**s, "material": mat(s["material"])}, many=True)
+    for s in d["support"]:
+        table("support", s, many=True)
+    for a in d["actuator"]:
+        table("actuator", {**a, "material": mat(a["material"])}, many=True)
+    for s in d["sensor"]:
+        table("sensor", {k: v for k, v in s.items() if v is not None}, many=True)
+    for key in ("excitation", "control", "limits", "link"):
+        table(key, d[key])
+    em = asdict(rig.emulator_config)
+    em["damping"] = list(em["damping"]) if len(em["damping"]) > 1 else em["damping"][0]
+    table("emulator", em)
+    table("observer", asdict(rig.observer_config))
+    return "\n".join(lines) + "\n"

@@ -16,6 +16,11 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+SHAPES = ("shape_y and shape_theta_per_m are the mass-normalised mode (phi^T M phi = I) scaled so that its "
+          "largest |y| over the nodes is 1 (sign: its largest entry positive); modal_input_per_volt is per volt on "
+          "the mass-normalised mode [N m / (sqrt(kg) m) per V]")
+
+
 def summary(rig, n_modes: int | None = None) -> dict:
     """The modal summary of ``rig`` as a JSON-ready dict."""
     from plant_emulator import beam as beammod, modal
@@ -36,9 +41,15 @@ def summary(rig, n_modes: int | None = None) -> dict:
             "nodal_lines": int(np.sum(np.diff(np.sign(np.round(y / ref, 9)[np.abs(y / ref) > 1e-9])) != 0)),
             "modal_input_per_volt": mm.B_volts[k].tolist(),
         })
+    nyq = rig.control.rate / 2
+    for m in modes:
+        m["above_nyquist"] = m["frequency_hz"] > nyq
     return {
         "rig": rig.name,
         "dofs": int(model.free.size),
+        "shape_normalisation": SHAPES,
+        "loop_rate_hz": rig.control.rate,
+        "nyquist_hz": nyq,
         "mass_matrix": rig.beam.mass_matrix,
         "total_mass_kg": model.total_mass(),
         "frequencies_hz": mm.frequencies_hz.tolist(),
@@ -61,6 +72,14 @@ def run(args) -> int:
         raise UsageError("--modes must be at least 1")
     r = rigmod.load(args.rig)
     s = summary(r, args.modes)
+    high = [m["mode"] for m in s["modes"] if m["above_nyquist"]]
+    if high:
+        import sys
+
+        span = f"mode {high[0]}" if len(high) == 1 else f"modes {high[0]}..{high[-1]}"
+        print(f"piezohil modes: warning: {span} ({len(high)} of {len(s['modes'])}) {'lies' if len(high) == 1 else 'lie'} above {s['nyquist_hz']:g} Hz, the "
+              f"Nyquist frequency of the {s['loop_rate_hz']:g} Hz loop ([control] rate): a loop sampling at that rate "
+              "sees them aliased and cannot control them", file=sys.stderr)
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
@@ -68,8 +87,11 @@ def run(args) -> int:
     for a in s["actuators"]:
         print(f"  actuator on element {a['element']}: {a['material']} {a['thickness_m'] * 1e3:g} mm, "
               f"{a['moment_per_volt_Nm_per_V'] * 1e6:.2f} uN m/V, clamp {a['voltage_limit_v']:.0f} V ({a['limit']})")
-    print(f"  {'mode':>4} {'f [Hz]':>11}  {'nodal lines':>11}  tip-normalised deflection y(node 1..)")
+    print(f"  {'mode':>4} {'f [Hz]':>11}  {'nodal lines':>11}  deflection y(node 1..), scaled to max |y| = 1")
     for m in s["modes"]:
-        shape = " ".join(f"{v:+.3f}" for v in m["shape_y"])
-        print(f"  {m['mode']:>4} {m['frequency_hz']:11.2f}  {m['nodal_lines']:>11}  {shape}")
+        shape = " ".join(f"{v:+.3f}" for v in m["shape_y"][:12]) + (" ..." if len(m["shape_y"]) > 12 else "")
+        flag = "  above Nyquist" if m["above_nyquist"] else ""
+        print(f"  {m['mode']:>4} {m['frequency_hz']:11.2f}  {m['nodal_lines']:>11}  {shape}{flag}")
+    print("  (shapes: the mass-normalised modes, phi^T M phi = I, scaled to a largest |y| of 1; --json has theta "
+          "and the modal input per volt)")
     return 0
