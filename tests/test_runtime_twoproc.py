@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -63,20 +62,56 @@ def test_demo_controls_the_beam(demo):
 
 
 def test_demo_writes_plot_and_a_readable_recording(demo):
+    """One merged recording (controller and plant) made without a `rerun` on PATH, verified by
+    rerun's own CLI (shipped inside rerun-sdk), holding every entity the README lists."""
+    from controller.rrd_read import read, rerun_cli
+
     out, d = demo
     assert (out / "demo.png").stat().st_size > 20_000
     rrd = out / "demo.rrd"
-    rerun = shutil.which("rerun")
-    if rerun is None:
-        pytest.skip("the rerun CLI is not on PATH")
-    v = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert d["rrd"] == str(rrd)
+    v = subprocess.run([*rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
     assert v.returncode == 0, v.stderr
-    pr = subprocess.run([rerun, "rrd", "print", "-v", str(rrd)], capture_output=True, text=True, timeout=60)
-    assert pr.returncode == 0
-    for path in ("/controller/sensors", "/controller/modal/estimated", "/controller/voltage/commanded",
-                 "/controller/voltage/sent", "/controller/window", "/controller/timing/lateness_us",
-                 "/controller/timing/compute_us", "/plant/y", "/plant/modal/q", "/plant/voltage/applied"):
-        assert path in pr.stdout, path
+    series, events = read(rrd)
+    for path in ("/controller/sensors/strain_ue", "/controller/sensors/displacement_um", "/controller/modal/q",
+                 "/controller/modal/qdot", "/controller/voltage/commanded", "/controller/voltage/sent",
+                 "/controller/window", "/controller/timing/lateness_us", "/controller/timing/compute_us",
+                 "/controller/timing/period_us", "/plant/deflection_um", "/plant/modal/q", "/plant/modal/qdot",
+                 "/plant/voltage/applied", "/plant/excitation/force_n"):
+        assert path in series, path
+    # Named by what they are: commanded, sent and applied volts are three distinct series.
+    assert series["/controller/voltage/commanded"].names == ["commanded (el. 1)"]
+    assert series["/controller/voltage/sent"].names == ["sent (el. 1)"]
+    assert series["/plant/voltage/applied"].names == ["applied (el. 1)"]
+    assert series["/controller/modal/q"].names[0] == "q1 estimated" and series["/plant/modal/q"].names[0] == "q1 true"
+    texts = [e[2] for e in events]
+    assert sum(t.startswith("impulse:") for t in texts) == 2
+    assert any(t.startswith("arm; control off") for t in texts) and any(t.startswith("arm; control on") for t in texts)
+    assert "/plant/safety/state: ARMED" in texts
+    # The plant's truth is at full rate: one row per emulator step served.
+    assert len(series["/plant/deflection_um"].t) == d["emulator"]["steps"]
+    # The summary's numbers are the figure's: the missed share is of periods, not of cycles run.
+    assert d["missed_percent_of_periods"] == pytest.approx(100 * d["missed_cycles"] / (d["cycles"] + d["missed_cycles"]))
+
+
+def test_demo_runs_a_plant_that_differs_from_the_design(tmp_path):
+    """``demo --plant``: the emulator runs the plant rig (here 5 % stiffer and damped 0.5 %), the
+    controller its own design; the summary names both and the loop still calms the beam."""
+    plant = tmp_path / "bench.toml"
+    from plant_emulator import rig as rigmod
+
+    head, emu = rigmod.to_toml(rigmod.load("steel-cantilever")).split("[emulator]")
+    emu = emu.replace("stiffness_error = 0.0", "stiffness_error = 0.05").replace("damping = 0.0", "damping = 0.005")
+    plant.write_text(head.replace('name = "steel-cantilever"', 'name = "bench"') + "[emulator]" + emu)
+    proc = subprocess.run([sys.executable, "-m", "controller.cli", "demo", "--link", "pty", "--plant", str(plant),
+                           "--out", str(tmp_path / "o"), "--json", "--no-rrd", "--settle", "0.5"],
+                          capture_output=True, text=True, timeout=180, cwd=ROOT, env=ENV)
+    assert proc.returncode == 0, proc.stderr
+    d = json.loads(proc.stdout)
+    assert d["rig"] == "steel-cantilever" and d["plant"] == "bench"
+    # The plant's own damping shrinks the uncontrolled RMS, so the ratio is lower than the plain
+    # demo's: measured 2.4 with 23 % of periods missed (load 2.2). 1.5 leaves room for the host.
+    assert d["tip_attenuation"] > 1.5, d
 
 
 def test_killed_emulator_ends_in_a_clean_fault_exit():

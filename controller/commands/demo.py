@@ -303,6 +303,10 @@ def run(args) -> int:
              f"{r.name}: {load}, control off then on ({plant_note}{kind}, {d.meta['rate_hz']:g} Hz; "
              f"{missed_pct:.1f} % of periods missed)")
         res["plot"] = str(out / "demo.png")
+    worse = res.get("tip_attenuation", 1.0) < 1.0
+    if worse:
+        warnings.append(f"control made the tip response worse (attenuation {res['tip_attenuation']:.2f}x): the design "
+                        "does not suit this plant")
     if missed_pct > MISSED_WARN_PERCENT:
         warnings.append(f"{missed_pct:.1f} % of the loop's periods were missed (above {MISSED_WARN_PERCENT:g} %): the "
                         "host is too loaded for these numbers to stand for the design")
@@ -357,4 +361,4 @@ def run(args) -> int:
             print(f"  fault: {f}")
     for w in warnings:
         print(f"piezohil demo: warning: {w}", file=sys.stderr)
-    return 0 if ended_ok else 3
+    return 0 if ended_ok and not worse else 3
