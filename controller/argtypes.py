@@ -72,7 +72,12 @@ def count(lo: int = 1, hi: int = 1_000_000):
     return parse
 
 
-def check_output(path: str | os.PathLike, what: str, *, directory: bool = False) -> Path:
+#: free space an .rrd needs to start: rerun's file sink blocks for good when the disk fills while it
+#: writes the recording's first bytes (the blueprint, some tens of KiB); later it only reports
+MIN_FREE_RRD = 1 << 20
+
+
+def check_output(path: str | os.PathLike, what: str, *, directory: bool = False, min_free: int = 0) -> Path:
     """Refuse an output path that cannot be written, before the work that produces it:
     :class:`~controller.errors.UsageError` naming ``what`` (the option). ``directory``: the path is a
     folder to create (``--out``); else a file whose folder must exist (or be creatable) and which
@@ -105,4 +110,10 @@ def check_output(path: str | os.PathLike, what: str, *, directory: bool = False)
         probe.unlink()
     except OSError as exc:
         raise UsageError(f"{what}: cannot write in {folder}: {exc.strerror or exc}") from None
+    if min_free:
+        import shutil
+
+        free = shutil.disk_usage(folder).free
+        if free < min_free:
+            raise UsageError(f"{what}: only {free // 1024} KiB free in {folder}; at least {min_free // 1024} KiB needed")
     return p

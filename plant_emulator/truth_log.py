@@ -116,7 +116,7 @@ class TruthLog:
                static=True, recording=rec)
         rr.log("/plant/safety/state", rr.StateConfiguration(
             values=["IDLE", "ARMED", "FAULT", "ESTOP"],
-            colors=[0x9E9E9EFF, 0x4CAF50FF, 0xEF5350FF, 0xB71C1CFF]), static=True, recording=rec)
+            colors=np.array([0x9E9E9EFF, 0x4CAF50FF, 0xEF5350FF, 0xB71C1CFF], np.uint32)), static=True, recording=rec)
 
     def start(self) -> None:
         self._thread.start()

@@ -75,7 +75,7 @@ def run(args) -> int:
     from firmware_protocol.messages import CommandCode
 
     if args.rrd:
-        argtypes.check_output(args.rrd, "--rrd")
+        argtypes.check_output(args.rrd, "--rrd", min_free=argtypes.MIN_FREE_RRD)
     try:
         d = load_design(args.rig, args.rate)
     except DesignFileError as exc:
@@ -152,4 +152,6 @@ def run(args) -> int:
               f"clamped {out['clamped_samples']}; max sent {out['max_sent_v']:.1f} V of {max(out['clamp_v']):.0f} V")
         for f in out["faults"]:
             print(f"  fault: {f}", file=sys.stderr)
+    if logged and logged.get("error"):  # e.g. a full disk: the run was unaffected, the recording is not whole
+        print(f"piezohil control: warning: the recording failed: {logged['error']}", file=sys.stderr)
     return 3 if out["fault"] else 0

@@ -87,7 +87,7 @@ def run(args) -> int:
     from plant_emulator.emulator import Emulator, Options, serve
 
     if args.rrd:
-        argtypes.check_output(args.rrd, "--rrd")
+        argtypes.check_output(args.rrd, "--rrd", min_free=argtypes.MIN_FREE_RRD)
     r = rigmod.load(args.rig)
     if args.duration <= 0:
         raise UsageError("--duration must be positive")
@@ -155,4 +155,8 @@ def run(args) -> int:
         out["trace"] = trace.as_list()
         out["trace_dropped"] = trace.dropped
     print(json.dumps(out), flush=True)
+    if logged and logged.get("error"):  # e.g. a full disk: the run was unaffected, the recording is not whole
+        import sys
+
+        print(f"piezohil emulate: warning: the recording failed: {logged['error']}", file=sys.stderr)
     return code
