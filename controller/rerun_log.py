@@ -38,8 +38,9 @@ PATHS = {
     "period": "controller/timing/period_us",
 }
 EVENTS = "events"
-#: a step in device time above this many periods is a gap (missed cycles)
-GAP_PERIODS = 1.5
+#: a step in device time above this many periods is a gap: two or more samples missing (a single
+#: missing sample would be drawn across 0.4 ms at 5 kHz, invisibly; longer ones were drawn as ramps)
+GAP_PERIODS = 2.5
 
 
 def blueprint(n_modes: int = 0):
@@ -79,6 +80,9 @@ def blueprint(n_modes: int = 0):
             ),
             row_shares=[3, 2, 2, 2, 1],
         ),
+        # Open at the end of the recording: every view shows the whole run (playing from t = 0
+        # showed the empty seconds before the first impulse).
+        rrb.TimePanel(timeline="t", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
 

@@ -16,7 +16,7 @@ Entities (all under ``/plant``; the unit is in the name where it is not SI-obvio
 - ``/plant/safety/state``: amplifier state as a state timeline (IDLE, ARMED, FAULT, ESTOP), one
   entry per change
 
-Every served step is logged (full rate); steps the loop skipped are marked as gaps (a rerun
+Every served step is logged (full rate); runs of two or more steps the loop skipped are marked as gaps (a rerun
 ``Clear`` one step after the last row), which the plots draw as breaks, not ramps.
 
 Share a recording with the controller by giving both the same ``recording_id`` (application
@@ -172,7 +172,7 @@ class TruthLog:
 
         rr, dt = self.rr, self.emu.dt
         prev_t = np.concatenate([[self._last_t if self._last_t is not None else t[0]], t[:-1]])
-        jump = np.flatnonzero(t - prev_t > 1.5 * dt)
+        jump = np.flatnonzero(t - prev_t > 2.5 * dt)  # two or more steps missing (as the controller's log)
         if jump.size:
             gap = rr.TimeColumn("t", duration=prev_t[jump] + dt)
             for path in paths:

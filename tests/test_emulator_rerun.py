@@ -40,5 +40,5 @@ def test_rrd_holds_every_step_of_the_ground_truth(tmp_path, cli):
     assert y.names[0] == "true y node 1" and y.values.shape[1] == 4
     assert len(y.gaps) == summary["rerun"]["gaps"]
     steps = y.t[1:] - y.t[:-1]
-    assert int((steps > 1.5 * summary["dt_s"] if "dt_s" in summary else steps > 1.5 / 5000).sum()) == len(y.gaps)
+    assert int((steps > 2.5 / 5000).sum()) == len(y.gaps)  # two or more steps missing make a gap
     assert [e[2] for e in events if e[1] == "STATE"] == ["/plant/safety/state: IDLE"]

@@ -88,11 +88,11 @@ def metrics(t_off: np.ndarray, tip_off: np.ndarray, t_on: np.ndarray, tip_on: np
 
 
 def with_gaps(t: np.ndarray, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """``t``, ``x`` with a NaN after every step longer than 1.5 ``dt``, so a plot breaks the line
-    at missed samples instead of drawing a ramp across them."""
+    """``t``, ``x`` with a NaN after every step longer than 2.5 ``dt`` (two or more samples missing,
+    the recording's rule), so a plot breaks the line there instead of drawing a ramp across."""
     if t.size < 2:
         return t, x
-    cut = np.flatnonzero(np.diff(t) > 1.5 * dt) + 1
+    cut = np.flatnonzero(np.diff(t) > 2.5 * dt) + 1
     return np.insert(t, cut, t[cut - 1] + dt), np.insert(x.astype(float), cut, np.nan, axis=0)
 
 
@@ -305,8 +305,9 @@ def run(args) -> int:
         res["plot"] = str(out / "demo.png")
     worse = res.get("tip_attenuation", 1.0) < 1.0
     if worse:
-        warnings.append(f"control made the tip response worse (attenuation {res['tip_attenuation']:.2f}x): the design "
-                        "does not suit this plant")
+        why = ("the host missed too many periods" if missed_pct > MISSED_WARN_PERCENT else
+               "the design does not suit this plant")
+        warnings.append(f"control made the tip response worse (attenuation {res['tip_attenuation']:.2f}x): {why}")
     if missed_pct > MISSED_WARN_PERCENT:
         warnings.append(f"{missed_pct:.1f} % of the loop's periods were missed (above {MISSED_WARN_PERCENT:g} %): the "
                         "host is too loaded for these numbers to stand for the design")
