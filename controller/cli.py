@@ -22,6 +22,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("design", "controller.commands.design"),
     ("control", "controller.commands.control"),
     ("demo", "controller.commands.demo"),
+    ("export", "controller.commands.export"),
     ("dbc", "controller.commands.dbc"),
 ]
 

@@ -138,6 +138,7 @@ class RingLog:
         self._wrap_base = 0  # device-time unwrapping of the u32 microsecond clock
         self._last_us = None
         self._last_sent_t = None  # device time [s] of the last row shipped
+        self._batch_t0 = None  # device time [s] of the first row of the latest batch shipped
         self._clamping = np.zeros(n_outputs, bool)
         self._events: list[tuple[float | None, str, str]] = []
         self._ev_lock = threading.Lock()
@@ -227,6 +228,9 @@ class RingLog:
         while not self._stop.wait(self.period):
             self._ship()
         self._ship()
+        if self._events:  # events of a run without rows: date them at the start
+            self._batch_t0 = self._batch_t0 or 0.0
+            self._ship()
 
     def _ship(self) -> None:
         try:
@@ -246,6 +250,7 @@ class RingLog:
         idx = np.arange(r, w) % self.cap
         rr, rec = self.rr, self.rec
         tt = self.t_us[idx] * 1e-6
+        self._batch_t0 = float(tt[0])
         t = rr.TimeColumn("t", duration=tt)
         s = self.sensors[idx]
         cols = {
@@ -296,9 +301,12 @@ class RingLog:
         evs = [e for e in evs]
         if not evs:
             return
+        if self._batch_t0 is None and any(t is None for t, _, _ in evs):
+            with self._ev_lock:  # no row yet to date them by: keep them for the first batch
+                self._events = evs + self._events
+            return
         rr = self.rr
-        t0 = self._last_sent_t or 0.0
-        times = [t if t is not None else t0 for t, _, _ in evs]
+        times = [t if t is not None else self._batch_t0 for t, _, _ in evs]
         rr.send_columns(EVENTS, indexes=[rr.TimeColumn("t", duration=times)],
                         columns=rr.TextLog.columns(text=[e[1] for e in evs], level=[e[2] for e in evs]),
                         recording=self.rec)
