@@ -129,7 +129,13 @@ def run(args) -> int:
             ex = d.meta["excitation"]
             on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex["node"], amplitude=args.impulse,  # noqa: E731
                                            duration=ex["duration"])
+        if log is not None:
+            log.event(f"arm; control {'off (--no-control)' if args.no_control else 'on'}")
         ctl.run(stop=lambda: bool(stopping), on_start=on_start)
+        if log is not None:
+            log.event(f"disarm: {ctl.reason}", "ERROR" if ctl.summary()["fault"] else "INFO")
+            for f in ctl.summary()["faults"]:
+                log.event(f"fault: {f}", "ERROR")
         ended = time.monotonic()  # after safe_stop: CLOCK_MONOTONIC, comparable across processes
     finally:
         for s, h in old.items():
