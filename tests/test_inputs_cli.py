@@ -163,6 +163,8 @@ OPTION_CASES = [
     (["design", "steel-cantilever", "-o", "x.npz", "--rate", "1e300"], "--rate"),
     (["simulate", "steel-cantilever", "--horizon", "nan"], "--horizon"),
     (["simulate", "steel-cantilever", "--horizon", "1e6"], "--horizon"),
+    # Within --horizon's range but 2 GiB of history at eq. 29's 26 us step: refused before allocating.
+    (["simulate", "steel-cantilever", "--horizon", "100"], "would hold"),
     (["simulate", "steel-cantilever", "-R", "1e300"], "--weighting"),
     (["demo", "--duration", "nan"], "--duration"),
     (["modes", "steel-cantilever", "--modes", "0"], "--modes"),

@@ -45,9 +45,14 @@ def run(args) -> int:
     r = overrides(rigmod.load(args.rig), args)
     if r.control.weighting <= 0 or r.control.horizon <= 0:
         raise UsageError("--weighting and --horizon must be positive")
-    s = offline.setup(r, skip_singular=args.skip_singular)
-    # The batched simulation holds every state of every step of both runs: bound it before allocating.
-    need = 2 * (s.horizon / s.dt) * 2 * s.plant.n_modes * 8
+    try:
+        s = offline.setup(r, skip_singular=args.skip_singular)
+    except ValueError as exc:  # e.g. "time-sharing cycle too long for the stability check": the rig's
+        raise UsageError(f"cannot set the simulation up: {exc}") from None
+    # The batched simulation holds every state of every step of both runs, and about as much again
+    # in outputs and voltages (measured: 2.2 GB peak for 3.9 M steps of 12 states, 3x the states
+    # alone): bound it before allocating.
+    need = 3 * 2 * (s.horizon / s.dt) * 2 * s.plant.n_modes * 8
     if need > MAX_SIM_BYTES:
         raise UsageError(f"the simulation would hold {need / 2**30:.3g} GiB ({s.horizon:g} s in steps of "
                          f"{s.dt:.3g} s, {s.plant.n_modes} modes): at most {MAX_SIM_BYTES / 2**30:g} GiB; shorten "
