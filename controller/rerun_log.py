@@ -46,11 +46,18 @@ GAP_PERIODS = 2.5
 def blueprint(n_modes: int = 0):
     """The layout: one unit per view, every time axis linked (the cursor sits at the same time in
     each), measured beside true, estimated beside true; events and the safety state at the bottom."""
+    import rerun as rr
     import rerun.blueprint as rrb
 
-    def ts(name, contents, agg=None):
-        return rrb.TimeSeriesView(name=name, origin="/", contents=contents,
-                                  axis_x=rrb.TimeAxis(link="LinkToGlobal"),
+    # One time axis: every view starts on the same range (t = 0 to the cursor, which opens at the
+    # end) and is linked to the others, so zooming one zooms all. The link alone left each view
+    # auto-fitted to its own data (rendered: the controller's views began 1.7 s after the plant's).
+    def axis():
+        return rrb.TimeAxis(link="LinkToGlobal", view_range=rr.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seconds=0.0), end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0)))
+
+    def ts(name, contents):
+        return rrb.TimeSeriesView(name=name, origin="/", contents=contents, axis_x=axis(),
                                   plot_legend=rrb.PlotLegend(visible=True))
 
     return rrb.Blueprint(
@@ -75,7 +82,7 @@ def blueprint(n_modes: int = 0):
             ),
             rrb.Horizontal(
                 rrb.StateTimelineView(name="amplifier safety state", origin="/", contents=["/plant/safety/state"],
-                                      time_view=rrb.TimeAxis(link="LinkToGlobal")),
+                                      time_view=axis()),
                 rrb.TextLogView(name="events", origin="/events"),
             ),
             row_shares=[3, 2, 2, 2, 1],
