@@ -231,3 +231,38 @@ def test_stale_pty_gets_one_line(tmp_path):
     proc = run_cli("control", "steel-cantilever", "--link", f"serial://{ready['peer_url'].split('://', 1)[-1]}",
                    "--duration", "1", timeout=60)
     one_line_exit_2(proc)
+
+
+# ------------------------------------------------------------------------------------------ CLI habits
+def test_rig_list_json_and_toml_export_round_trip(tmp_path):
+    from plant_emulator import rig as rigmod
+
+    proc = run_cli("rig", "--list", "--json")
+    assert proc.returncode == 0, proc.stderr
+    listed = json.loads(proc.stdout)
+    assert {x["name"] for x in listed} == set(rigmod.builtin_names())
+    for name in rigmod.builtin_names():
+        proc = run_cli("rig", name, "--toml")
+        assert proc.returncode == 0, proc.stderr
+        p = write(tmp_path, f"{name}.toml", proc.stdout)
+        a, b = rigmod.load(name), rigmod.load(p)
+        da, db = a.to_dict(), b.to_dict()
+        for d in (da, db):
+            d["rig"].pop("source")
+            d.pop("emulator"), d.pop("observer")  # raw tables: the export fills every default in
+        assert da == db, name
+        assert a.emulator_config == b.emulator_config and a.observer_config == b.observer_config, name
+
+
+def test_modes_warns_above_nyquist_and_states_the_normalisation(tmp_path):
+    p = write(tmp_path, "fine.toml", rig_text(20))
+    proc = run_cli("modes", str(p), "--json")
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(proc.stdout)
+    high = [m["mode"] for m in s["modes"] if m["above_nyquist"]]
+    assert s["nyquist_hz"] == 2500.0 and high and all(m["frequency_hz"] > 2500 for m in s["modes"] if m["above_nyquist"])
+    assert "largest |y|" in s["shape_normalisation"]
+    warn = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    assert len(warn) == 1 and "Nyquist" in warn[0] and f"modes {high[0]}..{high[-1]}" in warn[0], proc.stderr
+    # Every shape is scaled to a largest |y| of exactly 1, as stated.
+    assert all(abs(max(abs(v) for v in m["shape_y"]) - 1.0) < 1e-9 for m in s["modes"])
