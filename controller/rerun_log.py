@@ -49,11 +49,11 @@ def blueprint(n_modes: int = 0):
     import rerun as rr
     import rerun.blueprint as rrb
 
-    # One time axis: every view starts on the same range (t = 0 to the cursor, which opens at the
-    # end) and is linked to the others, so zooming one zooms all. The link alone left each view
-    # auto-fitted to its own data (rendered: the controller's views began 1.7 s after the plant's).
+    # One time axis: every view shows the same range, t = 0 to the cursor (which opens at the end).
+    # LinkToGlobal left each view auto-fitted to its own data until the user zooms (rendered: the
+    # controller's views began 1.3 s after the plant's), and ignores view_range: so a fixed range.
     def axis():
-        return rrb.TimeAxis(link="LinkToGlobal", view_range=rr.TimeRange(
+        return rrb.TimeAxis(link="Independent", view_range=rr.TimeRange(
             start=rrb.TimeRangeBoundary.absolute(seconds=0.0), end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0)))
 
     def ts(name, contents):
@@ -92,6 +92,17 @@ def blueprint(n_modes: int = 0):
         rrb.TimePanel(timeline="t", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
+
+
+ORANGE, RED, BLUE, GREY = [255, 140, 0], [220, 30, 30], [40, 110, 220], [150, 150, 150]
+_TAB10 = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
+          [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]
+
+
+def mode_colours(n: int, light: bool = False) -> list[list[int]]:
+    """Mode k's colour, the same for its estimate and (lighter) its truth, so pairs read as pairs."""
+    out = [_TAB10[k % 10] for k in range(n)]
+    return [[(c + 2 * 255) // 3 for c in rgb] for rgb in out] if light else out
 
 
 def _sensor_label(kind: str, place) -> str:
@@ -155,21 +166,25 @@ class RingLog:
         sn = sensor_names or [_sensor_label(k, i + 1) for i, k in enumerate(kinds)]
         on = output_names or [f"output {j + 1}" for j in range(n_outputs)]
         MM, OFF, MAX = "MinMax", "Off", "Max"  # peaks drawn as they are; steps not averaged
+        # Colours: what is compared in one view must not look alike (rendered: commanded, sent and
+        # applied volts in three olive shades, one hiding the others).
+        n, m = self.n_modes, n_outputs
         styles = {
-            PATHS["strain"]: ([sn[i] for i in self.i_strain], MM),
-            PATHS["disp"]: ([sn[i] for i in self.i_disp], MM),
-            PATHS["q"]: ([f"q{i + 1} estimated" for i in range(self.n_modes)], MM),
-            PATHS["qd"]: ([f"q{i + 1}' estimated" for i in range(self.n_modes)], MM),
-            PATHS["v_cmd"]: ([f"commanded ({x})" for x in on], MM),
-            PATHS["v_sent"]: ([f"sent ({x})" for x in on], MM),
-            PATHS["window"]: (["window"], OFF),
-            PATHS["late"]: (["lateness"], MAX),
-            PATHS["compute"]: (["compute"], MAX),
-            PATHS["period"]: (["deadline (one period)"], OFF),
+            PATHS["strain"]: ([sn[i] for i in self.i_strain], MM, None),
+            PATHS["disp"]: ([sn[i] for i in self.i_disp], MM, [ORANGE] * len(self.i_disp)),
+            PATHS["q"]: ([f"q{i + 1} estimated" for i in range(n)], MM, mode_colours(n)),
+            PATHS["qd"]: ([f"q{i + 1}' estimated" for i in range(n)], MM, mode_colours(n)),
+            PATHS["v_cmd"]: ([f"commanded ({x})" for x in on], MM, [ORANGE] * m),
+            PATHS["v_sent"]: ([f"sent ({x})" for x in on], MM, [RED] * m),
+            PATHS["window"]: (["window"], OFF, None),
+            PATHS["late"]: (["lateness"], MAX, [RED]),
+            PATHS["compute"]: (["compute"], MAX, [BLUE]),
+            PATHS["period"]: (["deadline (one period)"], OFF, [GREY]),
         }
-        for path, (ns, agg) in styles.items():
+        for path, (ns, agg, colours) in styles.items():
             if ns:
-                rr.log(path, rr.SeriesLines(names=ns, aggregation_policy=agg), static=True, recording=self.rec)
+                rr.log(path, rr.SeriesLines(names=ns, aggregation_policy=agg, colors=colours), static=True,
+                       recording=self.rec)
         # The sender thread competes with the loop for the GIL; a short switch interval (the default
         # is 5 ms) bounds how long it can hold the loop off.
         import sys

@@ -37,6 +37,11 @@ ENTITIES = ["/plant/deflection_um", "/plant/modal/q", "/plant/modal/qdot", "/pla
             "/plant/excitation/force_n", "/plant/safety/state"]
 
 
+#: matplotlib's tab10, the controller's mode colours (controller.rerun_log.mode_colours)
+TAB10 = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
+         [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]
+
+
 class Recorder:
     """The loop's side: a ring of ``RING`` rows of the emulator's state after each step."""
 
@@ -105,12 +110,16 @@ class TruthLog:
                                                       visible_series=[k in shown for k in range(1, nodes + 1)],
                                                       aggregation_policy="MinMax"),
                static=True, recording=rec)
+        # Mode k's colour as the controller's estimate, lighter (see controller.rerun_log).
+        light = [[(c + 2 * 255) // 3 for c in TAB10[k % 10]] for k in range(self.n_log)]
         rr.log("/plant/modal/q", rr.SeriesLines(names=[f"q{k} true" for k in range(1, self.n_log + 1)],
-                                                aggregation_policy="MinMax"), static=True, recording=rec)
+                                                aggregation_policy="MinMax", colors=light), static=True, recording=rec)
         rr.log("/plant/modal/qdot", rr.SeriesLines(names=[f"q{k}' true" for k in range(1, self.n_log + 1)],
-                                                   aggregation_policy="MinMax"), static=True, recording=rec)
+                                                   aggregation_policy="MinMax", colors=light), static=True,
+               recording=rec)
         rr.log("/plant/voltage/applied", rr.SeriesLines(names=[f"applied (el. {a.element})" for a in
-                                                               rig.beam.actuators], aggregation_policy="MinMax"),
+                                                               rig.beam.actuators], aggregation_policy="MinMax",
+                                                        colors=[[40, 40, 40]] * len(rig.beam.actuators)),
                static=True, recording=rec)
         rr.log("/plant/excitation/force_n", rr.SeriesLines(names=["force on the beam"], aggregation_policy="MinMax"),
                static=True, recording=rec)
