@@ -100,6 +100,8 @@ class RuntimeDesign:
             meta = json.loads(arrays["meta"].tobytes().decode())
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise bad(f"metadata is not JSON ({exc})") from None
+        except RecursionError:  # "[[[[..." thousands deep
+            raise bad("metadata is nested too deep") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise bad("metadata is not a piezohil design")
         if meta.get("version") != VERSION:

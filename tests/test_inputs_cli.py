@@ -266,3 +266,14 @@ def test_modes_warns_above_nyquist_and_states_the_normalisation(tmp_path):
     assert len(warn) == 1 and "Nyquist" in warn[0] and f"modes {high[0]}..{high[-1]}" in warn[0], proc.stderr
     # Every shape is scaled to a largest |y| of exactly 1, as stated.
     assert all(abs(max(abs(v) for v in m["shape_y"]) - 1.0) < 1e-9 for m in s["modes"])
+
+
+def test_design_metadata_nested_20000_deep_is_one_line(tmp_path, good_design):
+    import numpy as np
+
+    with np.load(good_design) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["meta"] = np.frombuffer(("[" * 20000 + "]" * 20000).encode(), np.uint8)
+    p = tmp_path / "deep.npz"
+    np.savez(p, **arrays)
+    one_line_exit_2(run_cli("control", str(p), "--link", "serial:///dev/null", "--duration", "1"), "nested too deep")
