@@ -13,24 +13,26 @@ import signal
 import sys
 import time
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("control", help="run the real-time controller on a link")
     p.add_argument("rig", help="rig file, built-in rig name, or a design file (.npz) from `piezohil design`")
     p.add_argument("--link", required=True, metavar="URL",
                    help="link URL: serial:///dev/pts/N (an emulator's pty), can://socketcan/vcan0, ...")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate when designing from a rig")
-    p.add_argument("--duration", type=float, default=math.inf, metavar="S", help="stop after S seconds")
+    p.add_argument("--rate", type=argtypes.rate_hz(), default=None, metavar="HZ", help="loop rate when designing from a rig")
+    p.add_argument("--duration", type=argtypes.seconds(), default=math.inf, metavar="S", help="stop after S seconds")
     p.add_argument("--rrd", metavar="FILE", help="save the log to this .rrd")
     p.add_argument("--spawn-viewer", action="store_true", help="open the rerun viewer and stream to it")
     p.add_argument("--recording-id", metavar="ID", help="rerun recording id (share the emulator's)")
-    p.add_argument("--impulse", type=float, default=None, metavar="N",
+    p.add_argument("--impulse", type=argtypes.number(-10.0, 10.0, unit="N"), default=None, metavar="N",
                    help="ask the emulator for an impulse of N newtons at the rig's excitation node on start")
     p.add_argument("--no-control", action="store_true", help="arm and estimate but command 0 V")
     p.add_argument("--force", action="store_true", help="arm even when the stability check fails")
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
-    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
-    p.add_argument("--spin-us", type=float, default=60.0, metavar="US",
+    p.add_argument("--cpu", type=argtypes.count(0, 4095), default=None, help="pin the loop to this CPU")
+    p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=60.0, metavar="US",
                    help="spin this long before each deadline instead of sleeping (default 60)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--faults", metavar="SPEC", default=None,
@@ -78,8 +80,11 @@ def run(args) -> int:
     from controller.cli import UsageError
     from controller.errors import DesignFileError
     from controller.commands.linkopen import open_cli_link
+    from firmware_protocol.links import LinkClosed
     from firmware_protocol.messages import CommandCode
 
+    if args.rrd:
+        argtypes.check_output(args.rrd, "--rrd", min_free=argtypes.MIN_FREE_RRD)
     try:
         d = load_design(args.rig, args.rate)
     except DesignFileError as exc:
@@ -109,10 +114,9 @@ def run(args) -> int:
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog
 
-        log = RingLog(d.n_inputs, d.n_states, d.n_outputs, rrd=args.rrd, spawn=args.spawn_viewer,
-                      recording_id=args.recording_id,
-                      sensor_names=[f"{k} {p}" for k, p in zip(d.meta["sensor_kinds"], d.meta["sensor_places"])],
-                      output_names=[f"actuator on element {e}" for e in d.meta["actuator_elements"]])
+        log = RingLog.for_design(d, rrd=args.rrd, spawn=args.spawn_viewer, recording_id=args.recording_id)
+        if log.note:  # e.g. no display for --spawn-viewer: the recording goes to a file instead
+            print(f"piezohil control: note: {log.note}", file=sys.stderr)
     granted = None
     if args.realtime or args.cpu is not None:
         from plant_emulator.realtime import realtime
@@ -129,9 +133,14 @@ def run(args) -> int:
         except runtime.AmplifierFaulted as exc:
             # No 0 V / DISARM here: the amplifier is already at 0 V, or another controller drives it.
             refused = str(exc)
-        except runtime.ControlError as exc:
-            ctl.safe_stop()
-            raise UsageError(str(exc)) from None
+        except (runtime.ControlError, LinkClosed) as exc:  # LinkClosed: a stale pty (its emulator gone)
+            try:
+                ctl.safe_stop()
+            except LinkClosed:
+                pass
+            what = "the link closed during the handshake (is the emulator on that pty still running?): " \
+                if isinstance(exc, LinkClosed) else ""
+            raise UsageError(f"{what}{exc}") from None
         if refused:
             return _refused(refused, args.json, ctl.reason)
         on_start = None
@@ -139,7 +148,13 @@ def run(args) -> int:
             ex = d.meta["excitation"]
             on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex["node"], amplitude=args.impulse,  # noqa: E731
                                            duration=ex["duration"])
+        if log is not None:
+            log.event(f"arm; control {'off (--no-control)' if args.no_control else 'on'}")
         ctl.run(stop=lambda: bool(stopping), on_start=on_start)
+        if log is not None:
+            log.event(f"disarm: {ctl.reason}", "ERROR" if ctl.summary()["fault"] else "INFO")
+            for f in ctl.summary()["faults"]:
+                log.event(f"fault: {f}", "ERROR")
         ended = time.monotonic()  # after safe_stop: CLOCK_MONOTONIC, comparable across processes
     finally:
         for s, h in old.items():
@@ -162,4 +177,6 @@ def run(args) -> int:
               f"clamped {out['clamped_samples']}; max sent {out['max_sent_v']:.1f} V of {max(out['clamp_v']):.0f} V")
         for f in out["faults"]:
             print(f"  fault: {f}", file=sys.stderr)
+    if logged and logged.get("error"):  # e.g. a full disk: the run was unaffected, the recording is not whole
+        print(f"piezohil control: warning: the recording failed: {logged['error']}", file=sys.stderr)
     return 3 if out["fault"] else 0

@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import json
 
+from controller import argtypes
+
 
 def register(sub) -> None:
     p = sub.add_parser("design", help="build the runtime controller's arrays from a rig and save them")
     p.add_argument("rig", help="rig file (TOML) or built-in rig name")
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="design file to write (.npz)")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default [control] rate)")
+    p.add_argument("--rate", type=argtypes.rate_hz(), default=None, metavar="HZ", help="loop rate (default [control] rate)")
     p.add_argument("--json", action="store_true", help="print the design's summary as JSON")
     p.add_argument("--skip-singular", action="store_true",
                    help="leave singular time-sharing windows out of the cycle instead of refusing")
@@ -49,6 +51,7 @@ def run(args) -> int:
 
     from controller import design_checks
 
+    argtypes.check_output(args.output, "-o/--output")
     r = rigmod.load(args.rig)
     d = rd.build(r, args.rate, skip_singular=args.skip_singular)
     from controller.commands.linkopen import link_capacity

@@ -6,6 +6,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from controller import argtypes
+
+MAX_SIM_BYTES = 2 << 30  #: state history of one simulate run
+
 
 def register(sub) -> None:
     p = sub.add_parser("simulate", help="offline controlled and uncontrolled simulation, indices U_d, U_c, U_E "
@@ -13,15 +17,15 @@ def register(sub) -> None:
     p.add_argument("rig", help="rig file (TOML), built-in rig name, or a runtime design file (.npz) from `design`")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plot", metavar="FILE.png", help="write the time histories (paper style)")
-    p.add_argument("--horizon", type=float, help="override [control] horizon [s]")
+    p.add_argument("--horizon", type=argtypes.number(1e-3, 100.0, unit="s"), help="override [control] horizon [s]")
     g = p.add_argument_group("rig simulations (the paper's method, at the eq. 29 step)")
     g.add_argument("--reading", choices=["piezohil", "paper"], default="piezohil",
                    help="paper: t* = 0.1 s and the time-shared window switched every step (the settings the "
                         "paper's numbers imply); piezohil (default): [control] horizon and the auto interval")
     g.add_argument("--law", choices=["mimsc", "imsc", "pinv"], help="override [control] law")
-    g.add_argument("--weighting", "-R", type=float, help="override [control] weighting R")
-    g.add_argument("--interval", type=float, help="override the time-sharing interval [s]")
-    g.add_argument("--damping", type=float, help="override the modal damping ratio of the plant")
+    g.add_argument("--weighting", "-R", type=argtypes.number(1e-6, 1e6), help="override [control] weighting R")
+    g.add_argument("--interval", type=argtypes.number(0.0, 10.0, lo_open=True, unit="s"), help="override the time-sharing interval [s]")
+    g.add_argument("--damping", type=argtypes.number(0.0, 0.99), help="override the modal damping ratio of the plant")
     g.add_argument("--skip-singular", action="store_true",
                    help="leave singular time-sharing windows out of the cycle instead of refusing")
     d = p.add_argument_group("design-file simulations (the runtime controller at the loop rate)")
@@ -55,10 +59,23 @@ def run(args) -> int:
     if args.reading == "paper" and (args.horizon is not None or args.interval is not None):
         raise UsageError("--reading paper fixes the horizon (0.1 s) and the interval (one step): "
                          "use --reading piezohil with --horizon/--interval")
+    if args.plot:
+        argtypes.check_output(args.plot, "--plot")
     r = overrides(rigmod.load(args.rig), args)
     if r.control.weighting <= 0 or r.control.horizon <= 0:
         raise UsageError("--weighting and --horizon must be positive")
-    s = offline.setup(r, skip_singular=args.skip_singular, reading=args.reading)
+    try:
+        s = offline.setup(r, skip_singular=args.skip_singular, reading=args.reading)
+    except ValueError as exc:  # e.g. "time-sharing cycle too long for the stability check": the rig's
+        raise UsageError(f"cannot set the simulation up: {exc}") from None
+    # The batched simulation holds every state of every step of both runs, and about as much again
+    # in outputs and voltages (measured: 2.2 GB peak for 3.9 M steps of 12 states, 3x the states
+    # alone): bound it before allocating.
+    need = 3 * 2 * (s.horizon / s.dt) * 2 * s.plant.n_modes * 8
+    if need > MAX_SIM_BYTES:
+        raise UsageError(f"the simulation would hold {need / 2**30:.3g} GiB ({s.horizon:g} s in steps of "
+                         f"{s.dt:.3g} s, {s.plant.n_modes} modes): at most {MAX_SIM_BYTES / 2**30:g} GiB; shorten "
+                         "--horizon, or set [control] step or plant_modes")
     u, c = offline.run_pair(s)
     out = indices.summary(c)
     out.update({
