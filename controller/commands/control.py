@@ -107,15 +107,9 @@ def run(args) -> int:
                          "it prints: --link serial:///dev/pts/N")
     from controller.commands.linkopen import link_capacity
 
-    # Open first: a link that cannot be opened (an unknown interface) is the more useful answer than
-    # a load computed for it; then refuse a loop the link cannot carry, before anything is sent.
-    link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)), args.faults)
     amp = d.meta.get("amplifier") or {}
-    try:
-        link_capacity(url, d.n_outputs, d.n_inputs, d.meta["rate_hz"], 1000.0 / amp.get("heartbeat_ms", 20))
-    except UsageError:
-        link.close()
-        raise
+    link_capacity(url, d.n_outputs, d.n_inputs, d.meta["rate_hz"], 1000.0 / amp.get("heartbeat_ms", 20))
+    link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)), args.faults)
     log = None
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog
