@@ -37,12 +37,13 @@ def link_capacity(url: str, n_out: int, n_in: int, rate_hz: float, amp_heartbeat
     from controller.errors import UsageError
     from firmware_protocol.capacity import link_load
 
+    _check_url(url)  # an unknown interface is named as such, not given a load
     try:
         load = link_load(url, n_out, n_in, rate_hz, amp_heartbeat_hz)
     except ValueError as exc:
         raise UsageError(f"link {url!r}: {exc}") from None
     if not load.fits:
-        raise UsageError(f"the link cannot carry this loop: {load.describe()}; lower the rate (--rate) "
+        raise UsageError(f"link {url!r} cannot carry this loop: {load.describe()}; lower the rate (--rate) "
                          "or use a faster link")
     return load
 def _is_can_error(exc: BaseException) -> bool:
@@ -65,6 +66,11 @@ def _check_url(url: str) -> None:
         interface, channel, _ = parse_can_url(url)
     except ValueError as exc:
         raise UsageError(f"cannot open link {url!r}: {exc}") from None
+    import can
+
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise UsageError(f"cannot open link {url!r}: python-can has no interface {interface!r} "
+                         f"(it has {', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
     if interface == "udp_multicast" and channel:
         try:
             addr = ipaddress.ip_address(channel)
