@@ -1,19 +1,26 @@
 """The fixed-rate control loop: read samples from a link, update the modal observer, run the
-time-shared law, clamp, write the setpoint (ros2_control's read / update / write).
+law, clamp, write the setpoint (ros2_control's read / update / write), under supervision.
 
-Timing: absolute deadlines ``t0 + k T`` on the monotonic clock; sleep until shortly before the
-deadline, then spin. A cycle that starts a whole period late skips the missed cycles (counted,
-never burst). Lateness (start - deadline) and compute time go into histograms. Nothing in the loop
-allocates for logging: rows go into a preallocated ring that another thread sends to rerun.
+Timing comes from the loop kernel (:mod:`plant_emulator.realtime`): absolute deadlines ``t0 + k T`` on
+an injectable monotonic clock, sleep then spin, missed cycles skipped (counted, never burst),
+lateness and compute time in histograms, gc frozen for the run. Nothing in the loop allocates
+for logging: rows go into a preallocated ring that another thread sends to rerun.
 
-Safety: every command passes :func:`clamp`; on the way out, whatever the reason (duration, Ctrl-C,
-SIGTERM, link loss, an amplifier fault, an exception in the law) the loop sends 0 V and DISARM.
+The law is pluggable: any object with ``law(k, x) -> voltages`` (the voltages [V] to hold from
+sample ``k`` on, given the observer's prediction ``x`` for that instant) and a ``window``
+attribute; :class:`FeedbackLaw` is the design's time-shared MIMSC law. ``piezohil sweep`` passes
+an excitation law instead and keeps every guard.
+
+Safety: every command passes :func:`clamp` against the effective limit (the smaller of the
+design's clamp and the amplifier's handshake limit). The loop stops itself (see
+:mod:`controller.supervision` for how each threshold follows from the design) on too many
+clamped commands, exponential growth of the command, sensors at full scale, too many missed
+cycles, a status that stops arriving, the amplifier leaving ARMED, a mismatching handshake
+mid-run, link loss or an exception. On every way out it sends 0 V and DISARM.
 """
 from __future__ import annotations
 
-import gc
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,13 +29,14 @@ from firmware_protocol.links import LinkClosed
 from firmware_protocol.messages import (Command, CommandCode, Handshake, Sample, Setpoint, State,
                                         Status)
 
-from plant_emulator.realtime import sleep_until
+from plant_emulator.realtime import (FAULTS, MAX_SLEEP, ExitReason, Histogram, MonotonicClock, Periodic,
+                                 Rate, frozen_gc)
 
 from .design_file import RuntimeDesign
-from .timing import Histogram
+from .supervision import Supervisor
 
-#: Exit reasons that are faults (non-zero exit code).
-FAULTS = ("link_loss", "link_closed", "amplifier_fault", "law_error", "not_armed", "handshake", "saturated")
+__all__ = ["FAULTS", "ControlError", "Controller", "ExitReason", "FeedbackLaw", "Options", "Stats",
+           "check_handshake", "clamp", "effective_clamp"]
 
 
 class ControlError(RuntimeError):
@@ -38,17 +46,25 @@ class ControlError(RuntimeError):
 @dataclass
 class Options:
     """Runtime options. ``wait`` is how long into a cycle [fraction of the period] the loop waits
-    for the sample it expects before it runs without it."""
+    for the sample it expects before it runs without it. Values outside their range are clamped
+    into it (``spin`` 0..1 ms, ``wait`` 0..0.95, ``loss_periods`` >= 0)."""
 
     duration: float = math.inf
     spin: float = 60e-6
     wait: float = 0.6
     loss_periods: int = 0  # 0: the design's ([link] loss_periods)
     control: bool = True  # False: estimate only, command 0 V (an uncontrolled run, armed)
-    #: Stop (a fault) when every command for this long [s] had to be clamped: a loop that only
-    #: saturates is not controlling the beam (unstable, a plant unlike the design, or more delay
-    #: than the design tolerates). 0 disables the guard.
+    #: 0 disables the clamped-command guard (``saturated``); any other value keeps it, with the
+    #: window and limit derived from the design (controller.supervision).
     saturation_time: float = 0.1
+    supervise: bool = True  # False: only link loss and the amplifier's state (for tests of the guards' absence)
+
+    def __post_init__(self):
+        self.spin = min(max(float(self.spin), 0.0), 1e-3) if self.spin == self.spin else 60e-6
+        self.wait = min(max(float(self.wait), 0.0), 0.95) if self.wait == self.wait else 0.6
+        self.loss_periods = max(0, int(self.loss_periods))
+        if not self.duration > 0:
+            self.duration = 0.0
 
 
 @dataclass
@@ -69,6 +85,19 @@ class Stats:
     busy: Histogram = field(default_factory=Histogram)  # read + update + write
 
 
+class FeedbackLaw:
+    """The design's time-shared law: ``-K[w] x`` with ``w`` the window active at sample ``k``."""
+
+    feedback = True  # a feedback law: its command can only grow if the loop does (growth guard on)
+
+    def __init__(self, d: RuntimeDesign):
+        self.d, self.K, self.window = d, d.K, 0
+
+    def __call__(self, k: int, x: np.ndarray):
+        self.window = w = self.d.window_at(k)
+        return -(self.K[w] @ x)
+
+
 def clamp(v, limit) -> tuple[list[float], bool]:
     """``v`` clipped to ``+-limit`` [V], NaN to 0 V; whether anything was clipped.
 
@@ -82,6 +111,14 @@ def clamp(v, limit) -> tuple[list[float], bool]:
             x = 0.0 if x != x else (lim if x > 0 else -lim)
         out.append(x)
     return out, over
+
+
+def effective_clamp(d: RuntimeDesign, hs: Handshake | None) -> list[float]:
+    """Per output, the smaller of the design's clamp and the amplifier's limit [V]."""
+    c = [float(x) for x in d.clamp]
+    if hs is None or len(hs.outputs) != len(c):
+        return c
+    return [min(x, float(o.limit)) for x, o in zip(c, hs.outputs)]
 
 
 def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[str]:
@@ -109,11 +146,15 @@ def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[
 
 
 class Controller:
-    """The runtime controller on ``link`` with design ``d``; ``log`` is an optional ring log."""
+    """The runtime controller on ``link`` with design ``d``; ``log`` is an optional ring log,
+    ``law`` the per-sample law (default :class:`FeedbackLaw`), ``clock`` the loop's clock (default
+    the monotonic one)."""
 
-    def __init__(self, d: RuntimeDesign, link, log=None, options: Options | None = None):
+    def __init__(self, d: RuntimeDesign, link, log=None, options: Options | None = None, law=None, clock=None):
         self.d, self.link, self.log = d, link, log
         self.o = options or Options()
+        self.law = law if law is not None else FeedbackLaw(d)
+        self.clock = clock
         if link is not None and hasattr(link, "write_timeout"):
             # A peer that stops reading must cost the loop at most half a period, not block it:
             # what does not fit is dropped (the receiver resynchronises on the next frame).
@@ -123,12 +164,18 @@ class Controller:
         self.x = np.zeros(S)  # predicted state for the next sample instant
         self.v_held = [0.0] * m  # voltage held over the current sample interval (as sent)
         self.k_last: int | None = None  # unwrapped index of the last sample used
+        self.window = 0
         self.amp_state: State | None = None
         self.amp_faults = 0
-        self.reason = ""
+        self.reason: str = ""
+        self.supervisor: Supervisor | None = None
+        self.periodic: list = []  # (Periodic, fn): housekeeping run once per cycle when due
         self._seq = 0
         self._zero = np.zeros(m)
-        self._limit = [float(c) for c in d.clamp]
+        self._limit = [float(c) for c in d.clamp]  # effective clamp [V], set from the handshake
+        self._running = False
+        self._event: tuple | None = None  # (ExitReason, message) from a message mid-run
+        self._pending: list = []
         # Update and prediction fused: x+ = (A - A L C) x + A L y + B v = M [x, y, v], one product.
         p = d.n_inputs
         AL = d.A @ d.L
@@ -138,42 +185,63 @@ class Controller:
         self._vs = slice(S + p, S + p + m)
         self._S = S
 
+    def _clock(self):
+        if self.clock is None:
+            self.clock = MonotonicClock(round(self.o.spin * 1e9))
+        return self.clock
+
+    def every(self, seconds: float, fn) -> None:
+        """Run ``fn()`` once every ``seconds`` of the loop (housekeeping: a heartbeat to the
+        amplifier), between cycles; never more than once a cycle, never in a burst."""
+        self.periodic.append((Periodic(round(seconds * 1e9), self._clock().now_ns()), fn))
+
     # ------------------------------------------------------------------ start-up
-    def connect(self, timeout: float = 3.0) -> Handshake:
-        """Ask for the handshake until it comes; refuse an amplifier that does not match."""
+    def connect(self, timeout: float = 3.0, stop=None) -> Handshake | None:
+        """Ask for the handshake until it comes; refuse an amplifier that does not match. None
+        when ``stop()`` became true first (nothing armed)."""
         link = self.link
-        end = time.monotonic() + timeout
-        nxt = 0.0
+        mono = self._clock().now_ns
+        end = mono() + timeout * 1e9
+        nxt = 0
         while link.handshake is None:
-            now = time.monotonic()
+            now = mono()
+            if stop is not None and stop():
+                return None
             if now > end:
-                self.reason = "handshake"
+                self.reason = ExitReason.HANDSHAKE
                 raise ControlError(f"no handshake from the amplifier within {timeout:g} s on {link.url}")
             if now >= nxt:
                 link.send(Command(CommandCode.REQUEST_HANDSHAKE))
-                nxt = now + 0.2
+                nxt = now + 200_000_000
             self._absorb(link.recv(0.02))
-        problems = check_handshake(self.d, link.handshake)
-        if problems:
-            self.reason = "handshake"
-            raise ControlError("amplifier does not match the rig: " + "; ".join(problems))
+        self.check_handshake(link.handshake)
         return link.handshake
+
+    def check_handshake(self, hs: Handshake) -> None:
+        """Refuse (ControlError) an amplifier that does not match the design; adopt the smaller
+        of the design's clamp and the amplifier's limit."""
+        problems = check_handshake(self.d, hs)
+        if problems:
+            self.reason = ExitReason.HANDSHAKE
+            raise ControlError("amplifier does not match the rig: " + "; ".join(problems))
+        self._limit[:] = effective_clamp(self.d, hs)
 
     def arm(self, timeout: float = 1.0) -> None:
         """ARM the amplifier and wait for it to report ARMED."""
-        end = time.monotonic() + timeout
+        mono = self._clock().now_ns
+        end = mono() + timeout * 1e9
         self.link.send(Setpoint(self._next_seq(), tuple(self._zero)))
         self.link.send(Command(CommandCode.ARM))
         while self.amp_state != State.ARMED:
-            if time.monotonic() > end:
-                self.reason = "not_armed"
+            if mono() > end:
+                self.reason = ExitReason.NOT_ARMED
                 raise ControlError(f"amplifier did not arm (state {self.amp_state!r}, faults {self.amp_faults:#x})")
             self._absorb(self.link.recv(0.02))
 
     def command(self, code: CommandCode, **kw) -> None:
         self.link.send(Command(code, **kw))
 
-    # ------------------------------------------------------------------ loop
+    # ------------------------------------------------------------------ messages
     def _next_seq(self) -> int:
         self._seq = (self._seq + 1) & 0xFFFF
         return self._seq
@@ -183,10 +251,28 @@ class Controller:
         if t is Sample:
             return m
         if t is Status:
-            self.amp_state = m.state
-            self.amp_faults = m.faults
+            self.amp_state, self.amp_faults = m.state, m.faults
+            if self._running:
+                self.supervisor.status.feed(self.clock.now_ns())
+                if m.state != State.ARMED and self._event is None:
+                    self._amplifier_left(m.state)
+        elif t is Handshake and self._running and self._event is None:
+            problems = check_handshake(self.d, m)
+            if problems:
+                self._event = (ExitReason.HANDSHAKE_CHANGED,
+                               "a new handshake mid-run does not match the design: " + "; ".join(problems))
+            else:
+                self._limit[:] = effective_clamp(self.d, m)
         return None
 
+    def _amplifier_left(self, state: State) -> None:
+        what = f"amplifier state {state.name}, faults {self.amp_faults:#x}"
+        if state in (State.FAULT, State.ESTOP):
+            self._event = (ExitReason.AMPLIFIER_FAULT, what)
+        else:
+            self._event = (ExitReason.AMPLIFIER_DISARMED, f"the amplifier left ARMED unasked: {what}")
+
+    # ------------------------------------------------------------------ update
     def _unwrap(self, seq: int) -> int:
         if self.k_last is None:
             return seq
@@ -221,160 +307,179 @@ class Controller:
         st.samples += 1
         if not self.o.control:
             return self._zero
-        w = d.window_at(k + 1)
-        self.window = w
-        return -(d.K[w] @ x)
+        v = self.law(k + 1, x)
+        self.window = self.law.window
+        return v
 
+    # ------------------------------------------------------------------ the loop
     def run(self, stop=lambda: False, arm: bool = True, on_start=None) -> str:
-        """Arm (unless ``arm`` is False: already armed), run until the duration, ``stop()``, link
-        loss or a fault, and end in 0 V, disarmed. ``on_start()`` is called once, right after
-        arming (e.g. to trigger an excitation). Returns the reason."""
-        d, link, st, o = self.d, self.link, self.stats, self.o
-        period_ns = round(d.dt * 1e9)
-        spin_ns = round(o.spin * 1e9)
-        wait_ns = round(o.wait * period_ns)
-        limit = self._limit
-        mono = time.monotonic_ns
-        log = self.log
-        self.window = 0
-        reason = "duration"
-        end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
-        since_sample = 0
-        clamped_run = 0
-        saturation_cycles = math.inf if not o.saturation_time else max(1, round(o.saturation_time / d.dt))
-        loss_periods = o.loss_periods or int(d.meta.get("loss_periods", 1000))
-        # Collect before arming: a full collection takes longer than the amplifier's watchdog.
-        gc.collect()
-        gc.freeze()
+        """Arm (unless ``arm`` is False: already armed; never when ``stop()`` is already true),
+        run until the duration, ``stop()``, a guard or a fault, and end in 0 V, disarmed.
+        ``on_start()`` is called once, right after arming (e.g. to trigger an excitation).
+        Returns the :class:`ExitReason`."""
+        o, clock = self.o, self._clock()
+        self._event = None
+        self.supervisor = Supervisor(self.d, self._limit, o.loss_periods, now_ns=clock.now_ns(),
+                                     growth=o.supervise and o.control and getattr(self.law, "feedback", True),
+                                     clamp_guard=o.supervise and bool(o.saturation_time))
+        with frozen_gc():
+            reason = self._start(stop, arm, on_start)
+            if reason is None:
+                self._running = True
+                try:
+                    reason = self._loop(stop, self.supervisor)
+                except LinkClosed as exc:
+                    reason = ExitReason.LINK_CLOSED
+                    self.stats.faults.append(str(exc))
+                except Exception as exc:  # a law that raises must still end in 0 V
+                    reason = ExitReason.LAW_ERROR
+                    self.stats.faults.append(f"{type(exc).__name__}: {exc}")
+                finally:
+                    self._running = False
+        return self._finish(reason)
+
+    def _start(self, stop, arm: bool, on_start) -> ExitReason | None:
+        """Arm, start, and wait for the first sample; a reason when that fails, else None."""
+        if stop():
+            return ExitReason.STOPPED  # Ctrl-C before arming: nothing is armed
         try:
             if arm:
                 self.arm()
             if on_start is not None:
                 on_start()
         except ControlError:
-            gc.unfreeze()
-            return self._finish(self.reason or "not_armed")
+            return ExitReason(self.reason or ExitReason.NOT_ARMED)
         except Exception as exc:
             # ARM may have gone out: on_start or the link failing here must still end in 0 V and
             # DISARM (it used to escape, leaving the amplifier ARMED until its watchdog faulted it).
-            gc.unfreeze()
             self.stats.faults.append(f"start-up: {type(exc).__name__}: {exc}")
-            return self._finish("link_closed" if isinstance(exc, LinkClosed) else "law_error")
+            return ExitReason.LINK_CLOSED if isinstance(exc, LinkClosed) else ExitReason.LAW_ERROR
         # Start from the newest sample: what queued up during start-up is history.
-        first = None
-        t_wait = mono()
-        while True:
+        mono, link = self.clock.now_ns, self.link
+        t_wait, first = mono(), None
+        self.supervisor.status.feed(t_wait)
+        while first is None:
             for m in link.recv_all():
                 s = self._absorb(m)
                 if s is not None:
                     first = s
-            if first is not None:
-                break
-            if mono() - t_wait > 1e9:
-                gc.unfreeze()
-                return self._finish("link_loss")
-            self._absorb(link.recv(0.001))
-        pending = [first]
+            if first is None:
+                if mono() - t_wait > 1e9:
+                    return ExitReason.LINK_LOSS
+                if stop():
+                    return ExitReason.STOPPED
+                first = self._absorb(link.recv(0.001))
+        self._pending = [first]
+        return None
+
+    def _trip(self, guard) -> ExitReason:
+        self.stats.faults.append(f"{guard.reason.value}: {guard.message()}")
+        return guard.reason
+
+    def _loop(self, stop, sup: Supervisor) -> ExitReason:
+        """The cycles: read, update, supervise, write, housekeeping; returns why it ended."""
+        d, link, st, o, log = self.d, self.link, self.stats, self.o, self.log
+        clock = self.clock
+        now = clock.now_ns
+        rate = Rate(round(d.dt * 1e9), clock)
         # Deadlines a third of a period after sample arrivals: the sample of a cycle is usually
         # there when it starts, and the wait budget covers the jitter.
-        t0 = mono() + period_ns // 3
-        k = 0
-        try:
-            while True:
-                if stop():
-                    reason = "stopped"
-                    break
-                deadline = t0 + k * period_ns
-                if deadline - t0 > end_ns:
-                    break
-                sleep_until(deadline, spin_ns)
-                start = mono()
-                late = start - deadline
-                if late >= period_ns:
-                    skip = late // period_ns
-                    st.missed += skip
-                    k += skip
-                    deadline = t0 + k * period_ns
-                    late = start - deadline
-                # read
-                for m in link.recv_all():
-                    s = self._absorb(m)
+        rate.t0 += rate.period // 3
+        wait_ns, slice_ns = round(o.wait * rate.period), int(MAX_SLEEP * 1e9)
+        end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
+        limit, pending, periodic = self._limit, self._pending, self.periodic
+        loss_periods, status = sup.t.loss_periods, sup.status
+        since_sample = 0
+        while True:
+            if stop():
+                return ExitReason.STOPPED
+            if rate.k * rate.period > end_ns:
+                return ExitReason.DURATION
+            late = rate.wait(stop)
+            if late is None:
+                return ExitReason.STOPPED
+            start = rate.start
+            st.missed += rate.skipped
+            # read
+            for m in link.recv_all():
+                s = self._absorb(m)
+                if s is not None:
+                    pending.append(s)
+            if not pending:
+                # The sample is late: wait for it within the cycle's budget, blocked in the
+                # kernel (a spinning wait would take the CPU the emulator needs on a small host).
+                deadline = rate.deadline
+                while True:
+                    left = wait_ns - (now() - deadline)
+                    if left <= 0:
+                        break
+                    s = self._absorb(link.recv(min(left, slice_ns) * 1e-9))
                     if s is not None:
                         pending.append(s)
-                if not pending:
-                    # The sample is late: wait for it within the cycle's budget, blocked in the
-                    # kernel (a spinning wait would take the CPU the emulator needs on a small host).
-                    while True:
-                        left = wait_ns - (mono() - deadline)
-                        if left <= 0:
-                            break
-                        s = self._absorb(link.recv(left * 1e-9))
-                        if s is not None:
-                            pending.append(s)
-                            break
-                    st.waited += 1
-                    start = mono()  # compute time counts from the sample, not the wait
-                # update
-                t_upd = mono()
-                v = None
-                for s in pending:
-                    r = self.update(s)
-                    if r is not None:
-                        v = r
-                newest = pending[-1] if pending else None
-                pending = []
-                if v is None:
-                    since_sample += 1
-                    st.stale_cycles += 1
-                    if since_sample >= loss_periods:
-                        reason = "link_loss"
                         break
-                else:
-                    since_sample = 0
-                    # write
-                    vc, over = clamp(v, limit)
-                    if over:
-                        st.clamped += 1
-                        clamped_run += 1
-                        if clamped_run >= saturation_cycles:
-                            reason = "saturated"
-                            st.faults.append(f"every command clamped for {o.saturation_time:g} s: the loop is not "
-                                             "controlling the beam")
-                            break
-                    else:
-                        clamped_run = 0
-                    st.compute.add_ns(mono() - t_upd)
-                    link.send(Setpoint(self._next_seq(), tuple(vc)))
-                    self.v_held = vc
-                    st.setpoints += 1
-                    for a, b in zip(v, vc):
-                        a, b = abs(a), abs(b)
-                        if a > st.max_command_v:
-                            st.max_command_v = a if a == a else st.max_command_v
-                        if b > st.max_sent_v:
-                            st.max_sent_v = b
-                    if log is not None:
-                        log.row(newest.device_time_us, newest.readings, self.x, v, vc, self.window,
-                                late, mono() - start)
-                if self.amp_state in (State.FAULT, State.ESTOP):
-                    reason = "amplifier_fault"
-                    st.faults.append(f"amplifier state {self.amp_state.name}, faults {self.amp_faults:#x}")
-                    break
-                st.cycles += 1
-                st.late.add_ns(late)
-                st.busy.add_ns(mono() - start)
-                k += 1
-        except LinkClosed as exc:
-            reason = "link_closed"
-            st.faults.append(str(exc))
-        except Exception as exc:  # a law that raises must still end in 0 V
-            reason = "law_error"
-            st.faults.append(f"{type(exc).__name__}: {exc}")
-        finally:
-            gc.unfreeze()
-        return self._finish(reason)
+                    if left > slice_ns and stop():
+                        return ExitReason.STOPPED
+                st.waited += 1
+                start = now()  # compute time counts from the sample, not the wait
+            # update
+            t_upd = now()
+            v = None
+            for s in pending:
+                r = self.update(s)
+                if r is not None:
+                    v = r
+                g = sup.readings(s.readings)
+                if g is not None:
+                    return self._trip(g)
+            newest = pending[-1] if pending else None
+            pending.clear()
+            if v is None:
+                since_sample += 1
+                st.stale_cycles += 1
+                if since_sample >= loss_periods:
+                    return ExitReason.LINK_LOSS
+            else:
+                since_sample = 0
+                # supervise, then write
+                vc, over = clamp(v, limit)
+                peak = 0.0
+                for a, b in zip(v, vc):
+                    a, b = abs(a), abs(b)
+                    if a > peak:
+                        peak = a
+                    if b > st.max_sent_v:
+                        st.max_sent_v = b
+                if peak > st.max_command_v:
+                    st.max_command_v = peak
+                if over:
+                    st.clamped += 1
+                g = sup.command(peak, over)
+                if g is not None:
+                    return self._trip(g)  # this command is not sent: 0 V follows
+                st.compute.add_ns(now() - t_upd)
+                link.send(Setpoint(self._next_seq(), tuple(vc)))
+                self.v_held = vc
+                st.setpoints += 1
+                if log is not None:
+                    log.row(newest.device_time_us, newest.readings, self.x, v, vc, self.window,
+                            late, now() - start)
+            if self._event is not None:
+                st.faults.append(self._event[1])
+                return self._event[0]
+            if status.expired(t_upd):
+                return self._trip(status)
+            g = sup.cycle(rate.skipped)
+            if g is not None:
+                return self._trip(g)
+            for p, fn in periodic:
+                if p.due(t_upd):
+                    fn()
+            st.cycles += 1
+            st.late.add_ns(late)
+            st.busy.add_ns(now() - start)
+            rate.tick()
 
-    def _finish(self, reason: str) -> str:
+    def _finish(self, reason: ExitReason) -> ExitReason:
         self.reason = reason
         self.safe_stop()
         return reason
@@ -391,9 +496,10 @@ class Controller:
 
     def summary(self) -> dict:
         st = self.stats
+        reason = str(self.reason)
         return {
-            "reason": self.reason,
-            "fault": self.reason in FAULTS,
+            "reason": reason,
+            "fault": reason in FAULTS,
             "cycles": st.cycles,
             "missed_cycles": st.missed,
             "missed_fraction": st.missed / max(1, st.cycles + st.missed),
@@ -409,6 +515,8 @@ class Controller:
             "max_command_v": st.max_command_v,
             "max_sent_v": st.max_sent_v,
             "clamp_v": self.d.clamp.tolist(),
+            "effective_clamp_v": list(self._limit),
+            "supervision": self.supervisor.describe() if self.supervisor is not None else None,
             "faults": st.faults,
             "link_counters": self.link.counters.as_dict() if hasattr(self.link.counters, "as_dict") else {},
         }

@@ -1,8 +1,8 @@
 """The loop's microsecond histograms: one implementation, in the loop kernel
-(:class:`plant_emulator.loop.Histogram`), shared with the emulator."""
+(:class:`plant_emulator.realtime.Histogram`), shared with the emulator."""
 from __future__ import annotations
 
-from plant_emulator.loop import Histogram
+from plant_emulator.realtime import Histogram
 
 BINS = Histogram.BINS
 

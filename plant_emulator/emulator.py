@@ -16,13 +16,14 @@ Each step ``k`` (device time ``t_k = k dt``):
 Until the controller is first heard the emulator repeats its handshake every 50 ms and sends
 nothing else, so a pty peer that connects late does not meet a backlog of stale samples.
 
-Real time: absolute deadlines on ``time.monotonic_ns``, sleep then spin; a step that starts
-a whole period or more late skips the missed steps (counted), never bursts: the beam still moves
-through them in one exact multi-step update with the inputs held.
+Real time: the loop kernel (:mod:`plant_emulator.realtime`): absolute deadlines on the monotonic
+clock, sleep then spin; a step that starts a whole period or more late skips the missed steps
+(counted), never bursts: the beam still moves through them in one exact multi-step update with
+the inputs held.
 """
 from __future__ import annotations
 
-import gc
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -31,23 +32,13 @@ import numpy as np
 
 from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
-from .realtime import sleep_until
+from .realtime import ExitReason, Histogram, MonotonicClock, Rate, frozen_gc
 from .rig import EmulatorConfig, Rig
 from .safety import ARMED, Safety
 from .sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard
 MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
-HIST_BINS = 20000  #: 1 us bins of the lateness and compute histograms (last = overflow)
-
-
-def percentile_us(hist: np.ndarray, p: float) -> float | None:
-    """The ``p``-th percentile [us] of a 1 us-bin histogram (bin i = [i, i+1) us)."""
-    n = int(hist.sum())
-    if n == 0:
-        return None
-    rank = max(1, math.ceil(p / 100.0 * n))
-    return float(np.searchsorted(np.cumsum(hist), rank))
 
 
 @dataclass
@@ -60,14 +51,17 @@ class Options:
     schedule: bool = True
     spin: float = 100e-6
     log_modes: int = 12
+    #: Multiplies every actuator's modal force per volt in the truth model (-1: wired backwards),
+    #: a truth-model fault for supervision tests; the handshake and the design do not see it.
+    actuator_gain: float = 1.0
 
 
 @dataclass
 class Stats:
     steps: int = 0
     missed: int = 0
-    late_hist: np.ndarray = field(default_factory=lambda: np.zeros(HIST_BINS, np.int64))
-    compute_hist: np.ndarray = field(default_factory=lambda: np.zeros(HIST_BINS, np.int64))
+    late: Histogram = field(default_factory=Histogram)
+    compute: Histogram = field(default_factory=Histogram)
     messages: int = 0
     unknown_commands: int = 0
     heartbeats: int = 0
@@ -88,6 +82,8 @@ class Emulator:
         self.rate = float(rate)
         self.dt = 1.0 / self.rate
         self.truth = truthmod.build(rig, cfg)
+        if opt.actuator_gain != 1.0:
+            self.truth = dataclasses.replace(self.truth, Bv=self.truth.Bv * float(opt.actuator_gain))
         self.sensors = SensorBank(self.truth, seed=cfg.seed)
         self.stepper = truthmod.Stepper(self.truth, self.dt, C=self.sensors.C)
         self.m = self.truth.Bv.shape[1]
@@ -228,10 +224,8 @@ class Emulator:
             "steps": st.steps,
             "missed_steps": st.missed,
             "device_time_s": self.t,
-            "lateness_us": {"p50": percentile_us(st.late_hist, 50), "p99": percentile_us(st.late_hist, 99),
-                            "max": _hist_max(st.late_hist)},
-            "compute_us": {"p50": percentile_us(st.compute_hist, 50), "p99": percentile_us(st.compute_hist, 99),
-                           "max": _hist_max(st.compute_hist)},
+            "lateness_us": st.late.summary(),
+            "compute_us": st.compute.summary(),
             **s,
             "max_abs_voltage_v": self.amplifier.peak,
             "clamp_v": self.clamp,
@@ -248,36 +242,29 @@ def _f32(x: float) -> float:
     return float(np.float32(x))
 
 
-def _hist_max(h: np.ndarray) -> float | None:
-    nz = np.flatnonzero(h)
-    return float(nz[-1]) if nz.size else None
-
-
 # ====================================================================== the real-time loop
 
-def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -> str:
+def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, clock=None) -> ExitReason:
     """Serve ``link`` in real time until ``duration`` [s] of device time or ``stop()``; returns
-    why it ended ("duration", "stopped", "link_closed"). Outputs end at 0 V and disarmed."""
+    why it ended (DURATION, STOPPED, LINK_CLOSED). Outputs end at 0 V and disarmed."""
     from firmware_protocol.links import LinkClosed
     from firmware_protocol.messages import Command, Sample, Setpoint, Status
 
     # A real amplifier drops frames the peer does not read; it never blocks its loop on them.
     link.write_timeout = 0.0
     st = emu.stats
-    period_ns = round(emu.dt * 1e9)
+    clock = clock or MonotonicClock(round(emu.options.spin * 1e9))
     dt_us = emu.dt * 1e6
-    spin_ns = round(emu.options.spin * 1e9)
     hb_every = max(1, round(emu.rate / emu.config.heartbeat))
     hs_every = max(1, round(emu.rate * HANDSHAKE_REPEAT))
     end_k = math.inf if duration == math.inf else round(duration * emu.rate)
     safety = emu.safety
-    late_hist, comp_hist = st.late_hist, st.compute_hist
-    top = HIST_BINS - 1
+    add_late, add_comp = st.late.add_ns, st.compute.add_ns
     heard = False
     hb_seq = 0
-    reason = "duration"
+    reason = ExitReason.DURATION
     send, recv_all = link.send, link.recv_all
-    mono, wall = time.monotonic_ns, time.time
+    mono, wall = clock.now_ns, time.time
 
     def status() -> Status:
         nonlocal hb_seq
@@ -287,72 +274,68 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False) -
                       link.counters.frames_dropped & 0xFFFF,
                       (safety.rejected_total + sum(safety.commands_refused.values())) & 0xFFFF)
 
-    gc.collect()
-    gc.freeze()  # the set-up's objects never need scanning again: shorter collections
-    t0 = mono()
-    try:
-        send(emu.handshake())
-        st.handshakes += 1
-        while emu.k < end_k:
-            if stop():
-                reason = "stopped"
-                break
-            deadline = t0 + emu.k * period_ns
-            sleep_until(deadline, spin_ns)
-            start = mono()
-            late = start - deadline
-            if late >= period_ns:  # a whole period or more late: skip, do not burst
-                emu.skip(late // period_ns)
-                deadline = t0 + emu.k * period_ns
-                late = start - deadline
-            k = emu.k
-            # 1. sample of the current state, first
-            if heard:
-                send(Sample(k & 0xFFFF, round(k * dt_us) & 0xFFFFFFFF, tuple(emu.readings())))
-            elif k % hs_every == 0:
-                send(emu.handshake())
-                st.handshakes += 1
-            # 2. messages
-            msgs = recv_all()
-            if msgs:
-                heard = True
-                w = wall()
-                answer = False
-                for m in msgs:
-                    st.messages += 1
-                    tm = type(m)
-                    if tm is Setpoint:
-                        age = w - m.rx_time if m.rx_time is not None else 0.0
-                        safety.setpoint(m.seq, m.voltages, age)
-                    elif tm is Command:
-                        code = int(m.code)
-                        if code == 5:  # REQUEST_HANDSHAKE
-                            send(emu.handshake())
-                            st.handshakes += 1
-                        else:
-                            emu.command(code, m.node, m.amplitude, m.frequency, m.duration)
-                            answer = True
-                if answer:
+    with frozen_gc():  # the set-up's objects never need scanning again: shorter collections
+        rate = Rate(round(emu.dt * 1e9), clock)
+        try:
+            send(emu.handshake())
+            st.handshakes += 1
+            while emu.k < end_k:
+                if stop():
+                    reason = ExitReason.STOPPED
+                    break
+                rate.k = emu.k  # the device's step index is the loop's cycle index
+                late = rate.wait(stop)
+                if late is None:
+                    reason = ExitReason.STOPPED
+                    break
+                start = rate.start
+                if rate.skipped:  # a whole period or more late: skip, do not burst
+                    emu.skip(rate.skipped)
+                k = emu.k
+                # 1. sample of the current state, first
+                if heard:
+                    send(Sample(k & 0xFFFF, round(k * dt_us) & 0xFFFFFFFF, tuple(emu.readings())))
+                elif k % hs_every == 0:
+                    send(emu.handshake())
+                    st.handshakes += 1
+                # 2. messages
+                msgs = recv_all()
+                if msgs:
+                    heard = True
+                    w = wall()
+                    answer = False
+                    for m in msgs:
+                        st.messages += 1
+                        tm = type(m)
+                        if tm is Setpoint:
+                            age = w - m.rx_time if m.rx_time is not None else 0.0
+                            safety.setpoint(m.seq, m.voltages, age)
+                        elif tm is Command:
+                            code = int(m.code)
+                            if code == 5:  # REQUEST_HANDSHAKE
+                                send(emu.handshake())
+                                st.handshakes += 1
+                            else:
+                                emu.command(code, m.node, m.amplitude, m.frequency, m.duration)
+                                answer = True
+                    if answer:
+                        send(status())
+                # 3. the device advances
+                emu.step()
+                # 4. heartbeat
+                if heard and k % hb_every == 0:
                     send(status())
-            # 3. the device advances
-            emu.step()
-            # 4. heartbeat
-            if heard and k % hb_every == 0:
-                send(status())
-            st.steps += 1
-            late_us = late // 1000
-            late_hist[late_us if late_us < top else top] += 1
-            c_us = (mono() - start) // 1000
-            comp_hist[c_us if c_us < top else top] += 1
-    except LinkClosed:
-        reason = "link_closed"
-    finally:
-        gc.unfreeze()
-        safety.shutdown()
-        emu.amplifier.zero()
-        if reason != "link_closed":
-            try:
-                send(status())  # tell the controller: IDLE, 0 V
-            except Exception:  # the link may be gone: nothing more to tell
-                pass
+                st.steps += 1
+                add_late(late)
+                add_comp(mono() - start)
+        except LinkClosed:
+            reason = ExitReason.LINK_CLOSED
+        finally:
+            safety.shutdown()
+            emu.amplifier.zero()
+            if reason != ExitReason.LINK_CLOSED:
+                try:
+                    send(status())  # tell the controller: IDLE, 0 V
+                except Exception:  # the link may be gone: nothing more to tell
+                    pass
     return reason

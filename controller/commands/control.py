@@ -1,9 +1,10 @@
 """``piezohil control RIG --link URL``: the real-time controller against an amplifier (or the
 emulator). RIG is a rig (designed on the spot) or a design file from ``piezohil design``.
 
-Exit codes: 0 when the run ended by its duration or Ctrl-C/SIGTERM; 3 when it ended on a fault
-(link loss, amplifier fault, law error); 2 on a usage, rig, design or handshake error. Every way
-out sends 0 V and DISARM first.
+Exit codes: 0 when the run ended by its duration or Ctrl-C/SIGTERM/SIGHUP; 3 when it ended on a
+fault (a supervision guard, link loss, the amplifier's state, a law error: one line ``control:
+fault REASON: why`` on stderr); 2 on a usage, rig, design or handshake error. Every way out sends
+0 V and DISARM first. A signal during the connection ends the run before anything is armed.
 """
 from __future__ import annotations
 
@@ -108,10 +109,11 @@ def run(args) -> int:
     ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control,
                                                            spin=max(0.0, args.spin_us) * 1e-6))
     stopping: list[int] = []
-    old = {s: signal.signal(s, lambda n, f: stopping.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, lambda n, f: stopping.append(n))
+           for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         try:
-            ctl.connect()
+            ctl.connect(stop=lambda: bool(stopping))
         except runtime.ControlError as exc:
             ctl.safe_stop()
             raise UsageError(str(exc)) from None
@@ -141,6 +143,7 @@ def run(args) -> int:
               f"{out['stale_cycles']} without a new sample); lateness p50/p99/max {lat['p50']}/{lat['p99']}/{lat['max']} us; "
               f"compute p50/p99 {comp['p50']}/{comp['p99']} us; busy p50 {out['busy_us']['p50']} us; "
               f"clamped {out['clamped_samples']}; max sent {out['max_sent_v']:.1f} V of {max(out['clamp_v']):.0f} V")
-        for f in out["faults"]:
-            print(f"  fault: {f}", file=sys.stderr)
+    if out["fault"]:
+        why = "; ".join(out["faults"]) or "no detail"
+        print(f"control: fault {out['reason']}: {why}", file=sys.stderr)
     return 3 if out["fault"] else 0

@@ -3,7 +3,7 @@ sensors) in real time on a link.
 
 stdout carries exactly two JSON lines, each flushed: ``{"event": "ready", ...}`` once the link is
 open (with ``peer_url``, the path a controller opens for a ``pty`` link) and ``{"event":
-"summary", ...}`` at exit. SIGINT/SIGTERM end the run cleanly (outputs to 0 V first), exit 0.
+"summary", ...}`` at exit. SIGINT/SIGTERM/SIGHUP end the run cleanly (outputs to 0 V first), exit 0.
 Exit 1 when the link closes under it, 2 on a rig or usage error.
 """
 from __future__ import annotations
@@ -42,6 +42,9 @@ def register(sub) -> None:
     p.add_argument("--trace", action="store_true",
                    help="report every change of the safety state and of the outputs between 0 V and "
                         "energised, with CLOCK_MONOTONIC times, in the summary (for time-to-0 V tests)")
+    p.add_argument("--actuator-gain", type=float, default=1.0, metavar="G",
+                   help="multiply every actuator's effect on the truth model by G (-1: a piezo wired "
+                        "backwards; the handshake is unchanged). For supervision tests, never on a bench")
     p.set_defaults(func=run)
 
 
@@ -60,9 +63,19 @@ class OutputTrace:
         self.dropped = 0
         self._key = None
         self._mono = time.monotonic
+        self._at_clamp = None  # |V| at or above this counts as at the clamp (99 % of the smallest)
+        self.clamp_steps = 0  # steps with an output at the clamp
+        self.clamp_first = self.clamp_last = None  # monotonic s of the first and last such step
 
     def record(self, emu) -> None:
         v = max(abs(x) for x in emu.volts)
+        if self._at_clamp is None:
+            self._at_clamp = 0.99 * min(emu.clamp)
+        if v >= self._at_clamp:
+            self.clamp_steps += 1
+            self.clamp_last = self._mono()
+            if self.clamp_first is None:
+                self.clamp_first = self.clamp_last
         key = (emu.safety.state, v != 0.0)
         if key != self._key:
             self._key = key
@@ -78,11 +91,17 @@ class OutputTrace:
 
         return [{"mono_s": m, "t_s": t, "state": STATE_NAMES[s], "v": v} for m, t, s, v in self.events]
 
+    def at_clamp(self, dt: float) -> dict:
+        """How long the outputs were at the clamp: steps, their time [s], first and last (monotonic s)."""
+        return {"steps": self.clamp_steps, "time_s": self.clamp_steps * dt, "first_mono_s": self.clamp_first,
+                "last_mono_s": self.clamp_last}
+
 
 def run(args) -> int:
     from controller.cli import UsageError
     from plant_emulator import rig as rigmod
     from plant_emulator.emulator import Emulator, Options, serve
+    from plant_emulator.realtime import ExitReason
 
     r = rigmod.load(args.rig)
     if args.duration <= 0:
@@ -90,7 +109,8 @@ def run(args) -> int:
     if args.spin_us < 0:
         raise UsageError("--spin-us must not be negative")
     try:
-        emu = Emulator(r, Options(rate=args.rate, schedule=not args.no_schedule, spin=args.spin_us * 1e-6))
+        emu = Emulator(r, Options(rate=args.rate, schedule=not args.no_schedule, spin=args.spin_us * 1e-6,
+                                  actuator_gain=args.actuator_gain))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     from controller.commands.linkopen import open_cli_link
@@ -119,7 +139,7 @@ def run(args) -> int:
     def on_signal(signum, _frame):
         stopping.append(signum)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     ready = {"event": "ready", "rig": r.name, "link": link.url or url, "peer_url": link.peer_url,
              "rate_hz": int(emu.rate), "dt_s": emu.dt, "truth_modes": emu.truth.n_modes,
              "outputs": len(emu.clamp), "inputs": len(emu.sensors.sensors), "clamp_v": emu.clamp,
@@ -140,9 +160,9 @@ def run(args) -> int:
             time.sleep(0.2)
         link.close()
         logged = log.stop() if log is not None else None
-    if reason == "link_closed":
+    if reason == ExitReason.LINK_CLOSED:
         code = 1
-    out = {"event": "summary", "reason": reason, "exit_code": code, **emu.summary(), "link": counters}
+    out = {"event": "summary", "reason": str(reason), "exit_code": code, **emu.summary(), "link": counters}
     if logged is not None:
         out["rerun"] = logged
     if hasattr(link, "faults"):
@@ -150,5 +170,6 @@ def run(args) -> int:
     if trace is not None:
         out["trace"] = trace.as_list()
         out["trace_dropped"] = trace.dropped
+        out["at_clamp"] = trace.at_clamp(emu.dt)
     print(json.dumps(out), flush=True)
     return code
