@@ -373,7 +373,7 @@ class Controller:
         return None
 
     def _trip(self, guard) -> ExitReason:
-        self.stats.faults.append(f"{guard.reason.value}: {guard.message()}")
+        self.stats.faults.append(guard.message())
         return guard.reason
 
     def _loop(self, stop, sup: Supervisor) -> ExitReason:

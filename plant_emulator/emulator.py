@@ -262,6 +262,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, c
     add_late, add_comp = st.late.add_ns, st.compute.add_ns
     heard = False
     hb_seq = 0
+    hb_next = 0  # step of the next heartbeat: a step index, so skipped steps cannot skip it
     reason = ExitReason.DURATION
     send, recv_all = link.send, link.recv_all
     mono, wall = clock.now_ns, time.time
@@ -323,8 +324,9 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, c
                 # 3. the device advances
                 emu.step()
                 # 4. heartbeat
-                if heard and k % hb_every == 0:
+                if heard and k >= hb_next:
                     send(status())
+                    hb_next = k + hb_every
                 st.steps += 1
                 add_late(late)
                 add_comp(mono() - start)

@@ -66,16 +66,24 @@ class OutputTrace:
         self._at_clamp = None  # |V| at or above this counts as at the clamp (99 % of the smallest)
         self.clamp_steps = 0  # steps with an output at the clamp
         self.clamp_first = self.clamp_last = None  # monotonic s of the first and last such step
+        self._large = None  # |V| above this (a quarter of the clamp) counts as large
+        self.large_steps = 0
+        self.large_first = self.large_last = None
 
     def record(self, emu) -> None:
         v = max(abs(x) for x in emu.volts)
         if self._at_clamp is None:
-            self._at_clamp = 0.99 * min(emu.clamp)
-        if v >= self._at_clamp:
-            self.clamp_steps += 1
-            self.clamp_last = self._mono()
-            if self.clamp_first is None:
-                self.clamp_first = self.clamp_last
+            self._at_clamp, self._large = 0.99 * min(emu.clamp), 0.25 * min(emu.clamp)
+        if v > self._large:
+            self.large_steps += 1
+            self.large_last = now = self._mono()
+            if self.large_first is None:
+                self.large_first = now
+            if v >= self._at_clamp:
+                self.clamp_steps += 1
+                self.clamp_last = now
+                if self.clamp_first is None:
+                    self.clamp_first = now
         key = (emu.safety.state, v != 0.0)
         if key != self._key:
             self._key = key
@@ -94,7 +102,9 @@ class OutputTrace:
     def at_clamp(self, dt: float) -> dict:
         """How long the outputs were at the clamp: steps, their time [s], first and last (monotonic s)."""
         return {"steps": self.clamp_steps, "time_s": self.clamp_steps * dt, "first_mono_s": self.clamp_first,
-                "last_mono_s": self.clamp_last}
+                "last_mono_s": self.clamp_last,
+                "large": {"above_v": self._large, "steps": self.large_steps, "time_s": self.large_steps * dt,
+                          "first_mono_s": self.large_first, "last_mono_s": self.large_last}}
 
 
 def run(args) -> int:

@@ -1,0 +1,302 @@
+"""The loop stops itself when it goes wrong, measured between processes (issue 10).
+
+The emulator runs in its own process with ``--trace`` (its safety state and outputs stamped with
+CLOCK_MONOTONIC, and how long its outputs were at the clamp or above a quarter of it), the
+controller in another (``piezohil control DESIGN.npz``), over a pty; the amplifier-state cases run
+over udp_multicast in a private network namespace with a third process on the bus. The design is
+always the nominal one; the plant or the link misbehaves:
+
+- the piezo wired backwards (``emulate --actuator-gain -1``);
+- setpoints 3, 5, 10 samples late (``emulate --faults delay=k dt``: what the emulator receives is
+  held that long);
+- a plant whose frequencies are 30 % low or high (``[emulator] stiffness_error`` -0.51 / +0.69).
+
+Each must end with exit 3, one ``control: fault REASON: why`` line on stderr, 0 V and not ARMED
+at the amplifier, and less than ``CLAMPED_BOUND`` of output at the clamp (the design notes'
+target: 50 ms). ``STOP_BOUND`` bounds the time from the first large output (above a quarter of
+the clamp) to 0 V. Measured figures are printed (``SUPERVISION ...``) and collected in
+docs/RELIABILITY.md.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from controller import runtime_design as rd
+from plant_emulator import rig as rigmod
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+       "PYTHONUNBUFFERED": "1"}
+WATCHDOG = 0.2
+CLAMPED_BOUND = 0.05  # s of output at the clamp (target of NOTES.md section 3)
+STOP_BOUND = 1.0  # s from the first output above a quarter of the clamp to 0 V (growth takes time to show)
+BASE = (ROOT / "plant_emulator" / "rigs" / "steel-cantilever.toml").read_text().replace(
+    '[link]\nurl = "auto"', f'[link]\nurl = "pty"\nwatchdog = {WATCHDOG}')
+DT = 1.0 / 5000
+
+
+@pytest.fixture(scope="module")
+def design(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sup")
+    rig = d / "rig.toml"
+    rig.write_text(BASE)
+    return str(rig), str(rd.build(rigmod.load(rig)).save(d / "design.npz"))
+
+
+def run_pair(rig: str, design: str, emu_args=(), ctl_args=(), duration: float = 3.0):
+    """Emulator (pty, --trace) and ``control`` to the end; (controller summary, stderr, exit code,
+    emulator summary)."""
+    emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", rig, "--link", "pty", "--no-schedule",
+                            "--trace", *emu_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=ENV, cwd=ROOT)
+    try:
+        line = emu.stdout.readline()
+        assert line, emu.stderr.read()
+        peer = json.loads(line)["peer_url"]
+        ctl = subprocess.run([sys.executable, "-m", "controller.cli", "control", design, "--link", peer, "--json",
+                              "--impulse", "0.1", "--duration", str(duration), *ctl_args],
+                             capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+        time.sleep(0.1)
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        out, err = emu.communicate(timeout=20)
+    assert emu.returncode == 0 and "Traceback" not in err, err
+    assert "Traceback" not in ctl.stderr, ctl.stderr
+    return json.loads(ctl.stdout), ctl.stderr, ctl.returncode, json.loads(out.strip().splitlines()[-1])
+
+
+def measure(es: dict) -> dict:
+    """From the emulator's trace: time at the clamp, time from the first large output (or the first
+    clamped one) to the first 0 V not ARMED after it, and the peak applied voltage."""
+    trace, ac = es["trace"], es["at_clamp"]
+    first = ac["large"]["first_mono_s"]
+    out = {"peak_v": es["max_abs_voltage_v"], "clamped_s": ac["time_s"], "large_s": ac["large"]["time_s"],
+           "large_to_0v_s": None, "clamp_to_0v_s": None}
+    last = trace[-1]
+    assert last["v"] == 0.0 and last["state"] != "ARMED"
+    for key, t in (("large_to_0v_s", first), ("clamp_to_0v_s", ac["first_mono_s"])):
+        if t is not None:
+            zero = [e for e in trace if e["mono_s"] >= t and e["v"] == 0.0 and e["state"] != "ARMED"]
+            out[key] = zero[0]["mono_s"] - t
+    return out
+
+
+CASES = {
+    "reversed polarity": ("", ["--actuator-gain", "-1"]),
+    "setpoints 3 samples late": ("", ["--faults", f"delay={3 * DT}"]),
+    "setpoints 5 samples late": ("", ["--faults", f"delay={5 * DT}"]),
+    "setpoints 10 samples late": ("", ["--faults", f"delay={10 * DT}"]),
+    "frequencies 30 % low": ("\n[emulator]\nstiffness_error = -0.51\n", []),
+    "frequencies 30 % high": ("\n[emulator]\nstiffness_error = 0.69\n", []),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_diverging_loop_is_stopped(design, case, tmp_path):
+    rig, npz = design
+    extra_rig, emu_args = CASES[case]
+    if extra_rig:
+        rig = tmp_path / "truth.toml"
+        rig.write_text(BASE + extra_rig)
+    s, err, code, es = run_pair(str(rig), npz, emu_args)
+    m = measure(es)
+    print(f"\nSUPERVISION {case}: exit {code}, reason {s['reason']}, peak applied {m['peak_v']:.0f} V, "
+          f"at the clamp {m['clamped_s'] * 1e3:.1f} ms, above 1/4 clamp {m['large_s'] * 1e3:.1f} ms, "
+          f"first large -> 0 V {m['large_to_0v_s']}, first clamp -> 0 V {m['clamp_to_0v_s']}; "
+          f"missed {s['missed_fraction']:.0%}; {s['faults']}")
+    if s["reason"] == "duration":
+        # Not diverging on this run (possible only where the loop's growth is slow): then nothing
+        # may have been large either.
+        assert code == 0 and m["large_s"] == 0.0, (s, m)
+        return
+    assert code == 3 and s["fault"], s
+    assert s["reason"] in ("diverging", "saturated", "adc_saturated", "overrun"), s
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"control: fault {s['reason']}: "), err
+    assert m["clamped_s"] < CLAMPED_BOUND, m
+    assert m["large_to_0v_s"] is None or m["large_to_0v_s"] < STOP_BOUND, m
+    assert s["max_sent_v"] <= s["clamp_v"][0] and es["max_abs_voltage_v"] <= es["clamp_v"][0]
+    assert es["state"] == "IDLE"  # DISARM arrived: the controller stopped, not the watchdog
+
+
+def test_a_status_that_stops_is_a_fault(design, tmp_path):
+    """An amplifier whose heartbeat stops (0.5 Hz here: none for 2 s) while samples still come:
+    the controller stops with status_lost after the design's loss time (0.2 s)."""
+    rig = tmp_path / "quiet.toml"
+    rig.write_text(BASE + "\n[emulator]\nheartbeat = 0.5\n")
+    s, err, code, es = run_pair(str(rig), design[1])
+    assert code == 3 and s["reason"] == "status_lost", s
+    assert "no status from the amplifier" in err
+    assert es["state"] == "IDLE" and s["cycles"] < 5000 * 2.0
+
+
+def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_path):
+    """An amplifier limited to 4158 V (1 % below the design's 4200 V clamp, within the handshake
+    tolerance) and a wild law with the clamped-command guard off: every setpoint at most 4158 V,
+    none rejected beyond the limit."""
+    import dataclasses
+
+    from controller import runtime
+    from firmware_protocol.links import open_link
+    from firmware_protocol.messages import CommandCode
+
+    d = runtime.RuntimeDesign.load(design[1])
+    wild = dataclasses.replace(d, K=d.K * 1e6)
+    rig = tmp_path / "lower.toml"
+    rig.write_text(BASE.replace("[link]", "[limits]\nvoltage = 4158.0\n[link]", 1) if "[limits]" not in BASE
+                   else BASE.replace("[limits]", "[limits]\nvoltage = 4158.0", 1))
+    emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", "pty",
+                            "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    try:
+        peer = json.loads(emu.stdout.readline())["peer_url"]
+        link = open_link(peer, role="controller")
+        ctl = runtime.Controller(wild, link, options=runtime.Options(duration=0.3, saturation_time=0, supervise=False))
+        ctl.connect()
+        reason = ctl.run(on_start=lambda: ctl.command(CommandCode.IMPULSE, node=4, amplitude=0.1, duration=1e-3))
+        link.close()
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        out, _ = emu.communicate(timeout=20)
+    es = json.loads(out.strip().splitlines()[-1])
+    s = ctl.summary()
+    assert reason == "duration" and s["clamped_samples"] > 100, s
+    assert s["effective_clamp_v"][0] == pytest.approx(4158.0, abs=0.01) and s["max_sent_v"] <= 4158.0 + 1e-9
+    assert es["setpoints_rejected"]["beyond_limit"] == 0 and es["max_abs_voltage_v"] <= 4158.0 + 1e-9
+
+
+def test_sighup_stops_like_sigterm(design):
+    rig, npz = design
+    emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", rig, "--link", "pty", "--no-schedule",
+                            "--trace"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    try:
+        peer = json.loads(emu.stdout.readline())["peer_url"]
+        ctl = subprocess.Popen([sys.executable, "-m", "controller.cli", "control", npz, "--link", peer, "--json",
+                                "--impulse", "0.1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               env=ENV, cwd=ROOT)
+        time.sleep(1.5)
+        assert ctl.poll() is None
+        t_hup = time.monotonic()
+        ctl.send_signal(signal.SIGHUP)
+        out, err = ctl.communicate(timeout=20)
+        time.sleep(0.1)
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        eout, _ = emu.communicate(timeout=20)
+    assert ctl.returncode == 0 and json.loads(out)["reason"] == "stopped", err
+    trace = json.loads(eout.strip().splitlines()[-1])["trace"]
+    zero = [e for e in trace if e["mono_s"] >= t_hup - 0.01 and e["v"] == 0.0 and e["state"] == "IDLE"]
+    assert zero and zero[0]["mono_s"] - t_hup < 0.1
+
+
+def test_ctrl_c_during_connect_never_arms(design):
+    """A controller waiting for a handshake that never comes gets SIGINT: it exits 0 (stopped) and
+    the amplifier side received handshake requests only, never ARM."""
+    from firmware_protocol.links import open_link
+    from firmware_protocol.messages import Command, CommandCode
+
+    amp = open_link("pty", role="amplifier")
+    try:
+        ctl = subprocess.Popen([sys.executable, "-m", "controller.cli", "control", design[1], "--link", amp.peer_url,
+                                "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+        got, t_end, sent = [], time.monotonic() + 30, False
+        while time.monotonic() < t_end and ctl.poll() is None:
+            m = amp.recv(0.05)
+            if m is not None:
+                got.append(m)
+            if not sent and any(isinstance(x, Command) for x in got):
+                time.sleep(0.3)
+                ctl.send_signal(signal.SIGINT)
+                sent = True
+        out, err = ctl.communicate(timeout=20)
+        got += amp.recv_all()
+    finally:
+        amp.close()
+    assert sent and ctl.returncode == 0 and json.loads(out)["reason"] == "stopped", err
+    codes = {int(m.code) for m in got if isinstance(m, Command)}
+    assert int(CommandCode.REQUEST_HANDSHAKE) in codes and int(CommandCode.ARM) not in codes, codes
+
+
+# ---------------------------------------------------------------- amplifier state, over CAN
+
+INTRUDER = r"""
+import sys, time
+from firmware_protocol.links import open_link
+from firmware_protocol.messages import Command, CommandCode, Handshake, InputChannel, InputKind, OutputChannel
+url, what, role = sys.argv[1], sys.argv[2], sys.argv[3]
+link = open_link(url, role=role, node=1)
+time.sleep(float(sys.argv[4]))
+t = time.monotonic()
+for _ in range(3):
+    if what == "disarm":
+        link.send(Command(CommandCode.DISARM))
+    else:  # an amplifier rebooted with another configuration: 1000 V full scale and limit
+        link.send(Handshake((OutputChannel(1000.0, 1000.0),), (InputChannel(InputKind.STRAIN, 1e-4),
+                            InputChannel(InputKind.DISPLACEMENT, 1e-3)), rate_hz=5000, node_id=1, seq=7))
+    time.sleep(0.002)
+print(t)
+link.close()
+"""
+
+
+@pytest.fixture
+def netns():
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 for a private network namespace")
+    name = f"phsup-{uuid.uuid4().hex[:8]}"
+    if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
+        pytest.skip("ip netns add failed")
+    try:
+        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
+                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
+            if subprocess.run(["ip", "-n", name, *cmd], capture_output=True).returncode != 0:
+                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed")
+        yield ["ip", "netns", "exec", name]
+    finally:
+        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
+@pytest.mark.parametrize("what", ["disarm", "handshake"])
+def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_path):
+    """Over udp_multicast: a third node sends DISARM (as a second controller would) or a HANDSHAKE
+    that does not match the design (an amplifier rebooted with another configuration, or a
+    duplicate node) 1.5 s into the run. The controller ends with exit 3 and says why."""
+    rig = tmp_path / "can.toml"
+    url = "can://udp_multicast/239.74.163.2"
+    rig.write_text(BASE.replace('url = "pty"', f'url = "{url}"'))
+    emu = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", url,
+                            "--no-schedule", "--trace"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=ENV, cwd=ROOT)
+    try:
+        json.loads(emu.stdout.readline())
+        ctl = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
+                                "--json", "--impulse", "0.1", "--duration", "10"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+        intr = subprocess.run([*netns, sys.executable, "-c", INTRUDER, url, what,
+                               "controller" if what == "disarm" else "amplifier", "2.0"],
+                              capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+        assert intr.returncode == 0, intr.stderr
+        t_event = float(intr.stdout.split()[-1])
+        out, err = ctl.communicate(timeout=30)
+        t_end = time.monotonic()
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        eout, _ = emu.communicate(timeout=20)
+    s = json.loads(out)
+    want = "amplifier_disarmed" if what == "disarm" else "handshake_changed"
+    assert ctl.returncode == 3 and s["reason"] == want, (s, err)
+    assert err.strip().startswith(f"control: fault {want}: ")
+    es = json.loads(eout.strip().splitlines()[-1])
+    assert es["max_abs_voltage_v"] <= es["clamp_v"][0] and es["trace"][-1]["v"] == 0.0
+    print(f"\nSUPERVISION {what} over CAN: reason {s['reason']}, controller ended "
+          f"{(t_end - t_event) * 1e3:.0f} ms after the intruder (process exit included); {s['faults']}")
+    assert t_end - t_event < 5.0
