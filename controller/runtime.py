@@ -321,7 +321,7 @@ class Controller:
         self._event = None
         self.supervisor = Supervisor(self.d, self._limit, o.loss_periods, now_ns=clock.now_ns(),
                                      growth=o.supervise and o.control and getattr(self.law, "feedback", True),
-                                     clamp_guard=o.supervise and bool(o.saturation_time))
+                                     clamp_guard=o.supervise and bool(o.saturation_time), guards=o.supervise)
         with frozen_gc():
             reason = self._start(stop, arm, on_start)
             if reason is None:

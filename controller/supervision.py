@@ -3,9 +3,10 @@ thresholds derived from the saved design, that stop a loop which has gone wrong.
 
 Everything is derived from the design's arrays and metadata, whatever its modes or state layout:
 
-- ``T1``, the period of the slowest oscillation the observer models: from the eigenvalues of the
-  design's discrete ``A`` (``f = |arg z| / (2 pi dt)``; delay or integrator states, at
-  ``arg z = 0``, are ignored). Every time window below is a whole number of ``T1``: one period is
+- ``T1``, the period of the slowest oscillation the observer models: the design's lowest
+  ``frequencies_hz``, or, for a design that states none, from the eigenvalues of its discrete
+  ``A`` (``f = |arg z| / (2 pi dt)``; delay or integrator states, at ``arg z = 0``, are ignored);
+  at most 0.1 s. Every time window below is a whole number of ``T1``: one period is
   the shortest span over which a vibration's amplitude (a peak) is defined.
 - **saturated** (clamped commands): a sliding window of ``4 T1``; it trips when a quarter of the
   window's commands (``T1`` worth of samples) had to be clamped. A loop that controls the beam
@@ -90,7 +91,10 @@ class Thresholds:
     @classmethod
     def derive(cls, d, clamp: list[float], loss_periods: int = 0) -> "Thresholds":
         dt = d.dt
-        T1 = slowest_period(d.A, dt)
+        f = d.meta.get("frequencies_hz") or []
+        # The design's own lowest frequency when it states one (a mode above the Nyquist rate
+        # aliases to a low frequency in A's eigenvalues); else from A.
+        T1 = min(1.0 / float(f[0]), MAX_PERIOD) if f and float(f[0]) > 0 else slowest_period(d.A, dt)
         per = max(1, math.ceil(T1 / dt))
         win = WINDOW_PERIODS * per
         loss = loss_periods or int(d.meta.get("loss_periods", 1000))
@@ -107,7 +111,7 @@ class Supervisor:
     sample, ``cycle(skipped)`` per executed cycle: each returns the guard that tripped or None."""
 
     def __init__(self, d, clamp: list[float], loss_periods: int = 0, *, growth: bool = True,
-                 clamp_guard: bool = True, now_ns: int = 0):
+                 clamp_guard: bool = True, guards: bool = True, now_ns: int = 0):
         self.t = t = Thresholds.derive(d, clamp, loss_periods)
         dt = d.dt
         self.clamped = (WindowCount(t.window_cycles, t.clamped_limit, ExitReason.SATURATED,
@@ -117,6 +121,7 @@ class Supervisor:
         self.adc = WindowCount(t.window_cycles, t.adc_limit, ExitReason.ADC_SATURATED,
                                "samples with a sensor at full scale", dt)
         self.overrun = BlockFraction(t.overrun_block, t.overrun_fraction, ExitReason.OVERRUN, "missed", dt)
+        self.guards = guards  # False: the ADC and overrun guards are off too (tests of what lies beneath)
         self.status = Timeout(round(t.status_timeout_s * 1e9), ExitReason.STATUS_LOST,
                               "status from the amplifier", now_ns)
         self._fs = [0.999 * float(f) for f in d.meta["sensor_full_scale"]]
@@ -131,6 +136,8 @@ class Supervisor:
         return None
 
     def readings(self, r):
+        if not self.guards:
+            return None
         at_fs = False
         for x, f in zip(r, self._fs):
             if x >= f or x <= -f:
@@ -139,6 +146,8 @@ class Supervisor:
         return self.adc if self.adc.add(at_fs) else None
 
     def cycle(self, skipped: int):
+        if not self.guards:
+            return None
         return self.overrun if self.overrun.add(skipped, skipped + 1) else None
 
     def describe(self) -> dict:

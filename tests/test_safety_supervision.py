@@ -234,7 +234,8 @@ from firmware_protocol.links import open_link
 from firmware_protocol.messages import Command, CommandCode, Handshake, InputChannel, InputKind, OutputChannel
 url, what, role = sys.argv[1], sys.argv[2], sys.argv[3]
 link = open_link(url, role=role, node=1)
-time.sleep(float(sys.argv[4]))
+print("ready", flush=True)
+sys.stdin.readline()  # go: imports and set-up are done, so this process takes no CPU from the loop now
 t = time.monotonic()
 for _ in range(3):
     if what == "disarm":
@@ -278,14 +279,18 @@ def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_pa
                            env=ENV, cwd=ROOT)
     try:
         json.loads(emu.stdout.readline())
+        intr = subprocess.Popen([*netns, sys.executable, "-c", INTRUDER, url, what,
+                                 "controller" if what == "disarm" else "amplifier"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+        assert intr.stdout.readline().strip() == "ready", intr.stderr.read()
         ctl = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
                                 "--json", "--impulse", "0.1", "--duration", "10"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
-        intr = subprocess.run([*netns, sys.executable, "-c", INTRUDER, url, what,
-                               "controller" if what == "disarm" else "amplifier", "2.0"],
-                              capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
-        assert intr.returncode == 0, intr.stderr
-        t_event = float(intr.stdout.split()[-1])
+        time.sleep(2.5)  # design file, handshake, arm, a second of control
+        assert ctl.poll() is None, ctl.communicate()
+        iout, ierr = intr.communicate("go\n", timeout=30)
+        assert intr.returncode == 0, ierr
+        t_event = float(iout.split()[-1])
         out, err = ctl.communicate(timeout=30)
         t_end = time.monotonic()
     finally:
@@ -297,6 +302,9 @@ def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_pa
     assert err.strip().startswith(f"control: fault {want}: ")
     es = json.loads(eout.strip().splitlines()[-1])
     assert es["max_abs_voltage_v"] <= es["clamp_v"][0] and es["trace"][-1]["v"] == 0.0
-    print(f"\nSUPERVISION {what} over CAN: reason {s['reason']}, controller ended "
-          f"{(t_end - t_event) * 1e3:.0f} ms after the intruder (process exit included); {s['faults']}")
+    zero = [e for e in es["trace"] if e["mono_s"] >= t_event and e["v"] == 0.0 and e["state"] != "ARMED"]
+    assert zero and es["trace"][-1]["state"] != "ARMED"
+    print(f"\nSUPERVISION {what} over CAN: reason {s['reason']}, 0 V {(zero[0]['mono_s'] - t_event) * 1e3:.1f} ms "
+          f"after the intruder's first frame, controller process ended {(t_end - t_event) * 1e3:.0f} ms after it; "
+          f"{s['faults']}")
     assert t_end - t_event < 5.0
