@@ -463,14 +463,15 @@ class Controller:
                 if log is not None:
                     log.row(newest.device_time_us, newest.readings, self.x, v, vc, self.window,
                             late, now() - start)
+                # Judged only while samples come: when they stop, link loss is the reason.
+                if status.expired(t_upd):
+                    return self._trip(status)
+                g = sup.cycle(rate.skipped)
+                if g is not None:
+                    return self._trip(g)
             if self._event is not None:
                 st.faults.append(self._event[1])
                 return self._event[0]
-            if status.expired(t_upd):
-                return self._trip(status)
-            g = sup.cycle(rate.skipped)
-            if g is not None:
-                return self._trip(g)
             for p, fn in periodic:
                 if p.due(t_upd):
                     fn()

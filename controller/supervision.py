@@ -24,7 +24,7 @@ Everything is derived from the design's arrays and metadata, whatever its modes 
 - **adc_saturated**: a sliding window of ``4 T1``; it trips when, in a quarter of it, some sensor
   read at its full scale (``sensor_full_scale``, as the handshake reports it): the observer is blind
   while a reading is clipped.
-- **overrun** (missed cycles): blocks of ``max(0.5 s, loss time)``; it trips when more than
+- **overrun** (missed cycles): blocks of ``max(1 s, loss time)``; it trips when more than
   ``L / (L + 1)`` of a block's periods were missed (at least 1/4), where ``L`` is the number of late
   samples the design's stability check proved tolerable (``robust_to_late_setpoints``,
   ``robust_to_two_late_setpoints``: 0, 1 or 2). A missed cycle leaves the amplifier holding the last
@@ -52,6 +52,7 @@ GROWTH_FLOOR = 0.05  #: of the clamp: peaks below this are never judged
 WINDOW_PERIODS = 4  #: sliding windows in slowest periods
 WINDOW_FRACTION = 0.25  #: of a window: clamped or saturated commands that trip
 MIN_STATUS_TIMEOUT = 0.1  #: s
+OVERRUN_BLOCK = 1.0  #: s: missed cycles are judged over blocks this long (a stall is not a loaded host)
 MAX_PERIOD = 0.1  #: s: a slower mode (quasi-static) does not stretch the windows beyond this
 
 
@@ -101,7 +102,7 @@ class Thresholds:
         L = tolerated_late_samples(d.meta)
         return cls(slowest_period_s=T1, window_cycles=win, clamped_limit=max(1, math.ceil(WINDOW_FRACTION * win)),
                    adc_limit=max(1, math.ceil(WINDOW_FRACTION * win)), growth_block=per,
-                   growth_floor_v=GROWTH_FLOOR * min(clamp), overrun_block=max(round(0.5 / dt), loss),
+                   growth_floor_v=GROWTH_FLOOR * min(clamp), overrun_block=max(round(OVERRUN_BLOCK / dt), loss),
                    overrun_fraction=max(0.25, L / (L + 1)), status_timeout_s=max(MIN_STATUS_TIMEOUT, loss * dt),
                    loss_periods=loss)
 

@@ -198,7 +198,7 @@ def test_thresholds_follow_the_design(design):
     per = math.ceil(1 / f1 / design.dt)
     assert (t.growth_block, t.window_cycles, t.clamped_limit) == (per, 4 * per, per)
     assert t.growth_floor_v == pytest.approx(0.05 * 4200)
-    assert t.overrun_fraction == pytest.approx(2 / 3) and t.overrun_block == 2500
+    assert t.overrun_fraction == pytest.approx(2 / 3) and t.overrun_block == 5000
     assert t.status_timeout_s == pytest.approx(0.2) and t.loss_periods == 1000
     # another rate, another design: the numbers move with it
     from controller import runtime_design as rd
@@ -244,7 +244,7 @@ def test_supervisor_guards_in_order(design):
     # overrun
     s = Supervisor(design, list(design.clamp))
     assert all(s.cycle(1) is None for _ in range(5000))  # half missed: tolerated
-    res = [s.cycle(3) for _ in range(1000)]
+    res = [s.cycle(3) for _ in range(2000)]
     assert any(g is not None and g.reason == ExitReason.OVERRUN for g in res)
     # no guards
     s = Supervisor(design, list(design.clamp), growth=False, clamp_guard=False, guards=False)
