@@ -157,7 +157,7 @@ def run(args) -> int:
             phases[name] = {"t": t - t[0] if t.size else t, "tip": log.sensors[rows, tip].copy(),
                             "v": log.v_sent[rows, 0].copy(), "reason": reason}
             stats.append(ctl.summary())
-            if reason not in ("duration", "stopped"):
+            if runtime.ExitReason(reason).fault:
                 break
         logged = log.close()
         link.close()
@@ -208,7 +208,7 @@ def run(args) -> int:
         if not ok:
             shutil.copyfile(ctl_rrd, merged)
         res["rrd"] = str(merged)
-    ended_ok = all(v["reason"] in ("duration", "stopped") for v in phases.values())
+    ended_ok = all(not runtime.ExitReason(v["reason"]).fault for v in phases.values())
     if args.json:
         print(json.dumps(res, indent=2, default=float))
     else:
