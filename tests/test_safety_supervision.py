@@ -231,11 +231,21 @@ def test_ctrl_c_during_connect_never_arms(design):
 INTRUDER = r"""
 import sys, time
 from firmware_protocol.links import open_link
-from firmware_protocol.messages import Command, CommandCode, Handshake, InputChannel, InputKind, OutputChannel
+from firmware_protocol.messages import (Command, CommandCode, Handshake, InputChannel, InputKind, OutputChannel,
+                                        Setpoint, State, Status)
 url, what, role = sys.argv[1], sys.argv[2], sys.argv[3]
 link = open_link(url, role=role, node=1)
 print("ready", flush=True)
 sys.stdin.readline()  # go: imports and set-up are done, so this process takes no CPU from the loop now
+# Act 0.3 s into the controlled run: after the amplifier reports ARMED (as a controller-side node
+# hears it) or the controller's setpoints flow (as an amplifier-side node hears them).
+end = time.monotonic() + 30
+while time.monotonic() < end:
+    m = link.recv(0.05)
+    if (type(m) is Status and m.state == State.ARMED) or type(m) is Setpoint:
+        break
+time.sleep(0.3)
+link.recv_all()
 t = time.monotonic()
 for _ in range(3):
     if what == "disarm":
@@ -286,9 +296,7 @@ def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_pa
         ctl = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
                                 "--json", "--impulse", "0.1", "--duration", "10"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
-        time.sleep(2.5)  # design file, handshake, arm, a second of control
-        assert ctl.poll() is None, ctl.communicate()
-        iout, ierr = intr.communicate("go\n", timeout=30)
+        iout, ierr = intr.communicate("go\n", timeout=60)
         assert intr.returncode == 0, ierr
         t_event = float(iout.split()[-1])
         out, err = ctl.communicate(timeout=30)
