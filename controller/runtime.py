@@ -253,7 +253,7 @@ class Controller:
         if t is Status:
             self.amp_state, self.amp_faults = m.state, m.faults
             if self._running:
-                self.supervisor.status.feed(self.clock.now_ns())
+                self.supervisor.status.feed(self.stats.samples)
                 if m.state != State.ARMED and self._event is None:
                     self._amplifier_left(m.state)
         elif t is Handshake and self._running and self._event is None:
@@ -357,7 +357,7 @@ class Controller:
         # Start from the newest sample: what queued up during start-up is history.
         mono, link = self.clock.now_ns, self.link
         t_wait, first = mono(), None
-        self.supervisor.status.feed(t_wait)
+        self.supervisor.status.feed(self.stats.samples)
         while first is None:
             for m in link.recv_all():
                 s = self._absorb(m)
@@ -464,7 +464,7 @@ class Controller:
                     log.row(newest.device_time_us, newest.readings, self.x, v, vc, self.window,
                             late, now() - start)
                 # Judged only while samples come: when they stop, link loss is the reason.
-                if status.expired(t_upd):
+                if status.expired(st.samples):
                     return self._trip(status)
                 g = sup.cycle(rate.skipped)
                 if g is not None:

@@ -30,9 +30,10 @@ Everything is derived from the design's arrays and metadata, whatever its modes 
   ``robust_to_two_late_setpoints``: 0, 1 or 2). A missed cycle leaves the amplifier holding the last
   setpoint one sample longer: past that fraction the average setpoint is later than the design
   tolerates.
-- **status_lost**: no Status from the amplifier for the design's loss time
-  (``loss_periods dt``, at least 0.1 s: the protocol's heartbeat comes at 20 Hz or more; the
-  emulator's at 50 Hz).
+- **status_lost**: no Status from the amplifier while the samples of the design's loss time
+  (``loss_periods``, at least 0.1 s worth) were received: the protocol's heartbeat comes at 20 Hz or
+  more (the emulator's at 50 Hz). Counted in samples received, so a stall of the controller
+  process (during which the amplifier drops statuses and samples alike) does not count.
 - The amplifier's state (it left ARMED: **amplifier_disarmed**, or FAULT/ESTOP:
   **amplifier_fault**) and a new handshake mid-run (**handshake_changed** on a mismatch) are
   checked by the controller as the messages arrive.
@@ -123,8 +124,10 @@ class Supervisor:
                                "samples with a sensor at full scale", dt)
         self.overrun = BlockFraction(t.overrun_block, t.overrun_fraction, ExitReason.OVERRUN, "missed", dt)
         self.guards = guards  # False: the ADC and overrun guards are off too (tests of what lies beneath)
-        self.status = Timeout(round(t.status_timeout_s * 1e9), ExitReason.STATUS_LOST,
-                              "status from the amplifier", now_ns)
+        # Counted in samples received, not in time: after a stall of this process (the amplifier
+        # dropped what did not fit, statuses with samples) samples and statuses resume together.
+        self.status = Timeout(round(t.status_timeout_s / dt), ExitReason.STATUS_LOST,
+                              "status from the amplifier", 0, dt, "samples received")
         self._fs = [0.999 * float(f) for f in d.meta["sensor_full_scale"]]
 
     def command(self, peak: float, clamped: bool):

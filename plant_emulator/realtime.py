@@ -334,20 +334,25 @@ class Growth:
 
 
 class Timeout:
-    """Trips when nothing was :meth:`feed`-ed for ``timeout_ns`` of the clock."""
+    """Trips when nothing was :meth:`feed`-ed for more than ``timeout`` of a count that only
+    grows: the clock's nanoseconds, or events of another kind (e.g. samples received, so that a
+    stall of this process, in which both stopped, does not count). ``unit`` [s] per count is for
+    the message."""
 
-    def __init__(self, timeout_ns: int, reason: ExitReason, what: str = "event", now_ns: int = 0):
-        self.timeout, self.reason, self.what = int(timeout_ns), reason, what
-        self.last = now_ns
+    def __init__(self, timeout: int, reason: ExitReason, what: str = "event", now: int = 0,
+                 unit: float = 1e-9, per: str = ""):
+        self.timeout, self.reason, self.what, self.unit, self.per = int(timeout), reason, what, unit, per
+        self.last = now
 
-    def feed(self, now_ns: int) -> None:
-        self.last = now_ns
+    def feed(self, now: int) -> None:
+        self.last = now
 
-    def expired(self, now_ns: int) -> bool:
-        return now_ns - self.last > self.timeout
+    def expired(self, now: int) -> bool:
+        return now - self.last > self.timeout
 
     def message(self) -> str:
-        return f"no {self.what} for more than {self.timeout * 1e-9:.3g} s"
+        per = f" ({self.timeout} {self.per})" if self.per else ""
+        return f"no {self.what} for more than {self.timeout * self.unit:.3g} s{per}"
 
 
 class Periodic:

@@ -142,11 +142,15 @@ def test_growth_trips_on_exponential_growth_only():
 
 
 def test_timeout_and_periodic_on_the_clock():
-    t = Timeout(200_000_000, ExitReason.STATUS_LOST, "status", now_ns=0)
+    t = Timeout(200_000_000, ExitReason.STATUS_LOST, "status", now=0)
     assert not t.expired(200_000_000) and t.expired(200_000_001)
     t.feed(150_000_000)
     assert not t.expired(350_000_000) and t.expired(350_000_001)
     assert "no status for more than 0.2 s" in t.message()
+    # counted in samples received: a stall in which nothing arrives does not count
+    t = Timeout(1000, ExitReason.STATUS_LOST, "status", 0, 2e-4, "samples received")
+    assert not t.expired(1000) and t.expired(1001)
+    assert t.message() == "no status for more than 0.2 s (1000 samples received)"
     p = Periodic(20_000_000, now_ns=0)  # a heartbeat every 20 ms
     fired = [now for now in range(0, 200_000_000, P) if p.due(now)]
     assert fired == list(range(20_000_000, 200_000_000, 20_000_000))
