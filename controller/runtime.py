@@ -323,19 +323,19 @@ class Controller:
                                      growth=o.supervise and o.control and getattr(self.law, "feedback", True),
                                      clamp_guard=o.supervise and bool(o.saturation_time), guards=o.supervise)
         with frozen_gc():
-            reason = self._start(stop, arm, on_start)
-            if reason is None:
-                self._running = True
-                try:
+            try:
+                reason = self._start(stop, arm, on_start)
+                if reason is None:
+                    self._running = True
                     reason = self._loop(stop, self.supervisor)
-                except LinkClosed as exc:
-                    reason = ExitReason.LINK_CLOSED
-                    self.stats.faults.append(str(exc))
-                except Exception as exc:  # a law that raises must still end in 0 V
-                    reason = ExitReason.LAW_ERROR
-                    self.stats.faults.append(f"{type(exc).__name__}: {exc}")
-                finally:
-                    self._running = False
+            except LinkClosed as exc:
+                reason = ExitReason.LINK_CLOSED
+                self.stats.faults.append(str(exc))
+            except Exception as exc:  # a law that raises must still end in 0 V
+                reason = ExitReason.LAW_ERROR
+                self.stats.faults.append(f"{type(exc).__name__}: {exc}")
+            finally:
+                self._running = False
         return self._finish(reason)
 
     def _start(self, stop, arm: bool, on_start) -> ExitReason | None:

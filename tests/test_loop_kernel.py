@@ -253,3 +253,47 @@ def test_supervisor_guards_in_order(design):
     # no guards
     s = Supervisor(design, list(design.clamp), growth=False, clamp_guard=False, guards=False)
     assert all(s.command(1e9, True) is None for _ in range(n)) and s.readings(sat) is None and s.cycle(100) is None
+
+
+def test_the_law_is_pluggable(design):
+    """``Controller(..., law=obj)``: the loop calls ``obj(k, x)`` per sample with the index of the
+    sample from which the voltage is held and the observer's prediction for it (what
+    ``piezohil sweep`` uses to drive an excitation under the same supervision)."""
+    from controller import runtime
+    from firmware_protocol.messages import Sample
+
+    calls = []
+
+    class Excite:
+        feedback = False  # not a feedback law: its command may grow by design (no growth guard)
+        window = 0
+
+        def __call__(self, k, x):
+            calls.append((k, x.copy()))
+            return [10.0 * math.sin(2 * math.pi * 100.0 * k * design.dt)]
+
+    ctl = runtime.Controller(design, link=None, law=Excite())
+    zeros = tuple(0.0 for _ in range(design.n_inputs))
+    out = [ctl.update(Sample(k, k * 200, zeros)) for k in range(5)]
+    assert [k for k, _ in calls] == [1, 2, 3, 4, 5]
+    assert out[1][0] == pytest.approx(10.0 * math.sin(2 * math.pi * 100.0 * 2 * design.dt))
+    assert calls[0][1].shape == (design.n_states,)
+    # the default is the design's feedback law, -K[w] x
+    ctl = runtime.Controller(design, link=None)
+    ctl.x[:] = 1e-6
+    v = ctl.update(Sample(0, 0, zeros))
+    assert np.allclose(v, -(design.K[design.window_at(1)] @ ctl.x))
+
+
+def test_effective_clamp_is_the_smaller_limit(design):
+    from controller import runtime
+    from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
+
+    c = float(design.clamp[0])
+    kinds = {"strain": InputKind.STRAIN, "displacement": InputKind.DISPLACEMENT}
+    ins = tuple(InputChannel(kinds[k], f) for k, f in zip(design.meta["sensor_kinds"], design.meta["sensor_full_scale"]))
+    for limit, want in ((0.99 * c, 0.99 * c), (1.01 * c, c)):
+        hs = Handshake((OutputChannel(1.25 * c, limit),), ins, rate_hz=5000, node_id=1, seq=0)
+        assert runtime.check_handshake(design, hs) == []  # within the 1 % tolerance
+        assert runtime.effective_clamp(design, hs) == [pytest.approx(want)]
+    assert runtime.effective_clamp(design, None) == [c]
