@@ -157,8 +157,9 @@ class Controller:
         self.clock = clock
         if link is not None and hasattr(link, "write_timeout"):
             # A peer that stops reading must cost the loop at most half a period, not block it:
-            # what does not fit is dropped (the receiver resynchronises on the next frame).
-            link.write_timeout = 0.5 * d.dt
+            # what does not fit is dropped (the receiver resynchronises on the next frame). At
+            # most MAX_SLEEP, so even a design with a huge dt cannot block the loop on a write.
+            link.write_timeout = min(0.5 * d.dt, MAX_SLEEP)
         self.stats = Stats()
         S, m = d.n_states, d.n_outputs
         self.x = np.zeros(S)  # predicted state for the next sample instant
