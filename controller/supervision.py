@@ -144,7 +144,7 @@ class Supervisor:
             return None
         at_fs = False
         for x, f in zip(r, self._fs):
-            if x >= f or x <= -f:
+            if not -f < x < f:
                 at_fs = True
                 break
         return self.adc if self.adc.add(at_fs) else None

@@ -249,13 +249,17 @@ class WindowCount:
         self.total = 0
 
     def add(self, event: bool) -> bool:
-        i = self._i
-        old = self._ring[i]
-        new = 1 if event else 0
-        self._ring[i] = new
-        self.count += new - old
-        self.total += new
-        self._i = i + 1 if i + 1 < self.window else 0
+        i, ring = self._i, self._ring
+        if event:
+            self.total += 1
+            if not ring[i]:
+                ring[i] = 1
+                self.count += 1
+        elif ring[i]:  # the common case (no event, none leaving the window) writes nothing
+            ring[i] = 0
+            self.count -= 1
+        i += 1
+        self._i = i if i < self.window else 0
         return self.count >= self.limit
 
     def message(self) -> str:
