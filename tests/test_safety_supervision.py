@@ -317,3 +317,30 @@ def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_pa
           f"after the intruder's first frame, controller process ended {(t_end - t_event) * 1e3:.0f} ms after it; "
           f"{s['faults']}")
     assert t_end - t_event < 5.0
+
+
+def test_a_diverging_loop_is_stopped_over_can(design, netns, tmp_path):
+    """The piezo wired backwards, over udp_multicast in a private namespace: stopped as over the pty."""
+    url = "can://udp_multicast/239.74.163.2"
+    rig = tmp_path / "can.toml"
+    rig.write_text(BASE.replace('url = "pty"', f'url = "{url}"'))
+    emu = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", url,
+                            "--no-schedule", "--trace", "--actuator-gain", "-1"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    try:
+        json.loads(emu.stdout.readline())
+        ctl = subprocess.run([*netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
+                              "--json", "--impulse", "0.1", "--duration", "3"], capture_output=True, text=True,
+                             env=ENV, cwd=ROOT, timeout=60)
+        time.sleep(0.1)
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        eout, _ = emu.communicate(timeout=20)
+    s, es = json.loads(ctl.stdout), json.loads(eout.strip().splitlines()[-1])
+    m = measure(es)
+    print(f"\nSUPERVISION reversed polarity over CAN: exit {ctl.returncode}, reason {s['reason']}, peak applied "
+          f"{m['peak_v']:.0f} V, at the clamp {m['clamped_s'] * 1e3:.1f} ms, first large -> 0 V {m['large_to_0v_s']}; "
+          f"missed {s['missed_fraction']:.0%}; {s['faults']}")
+    assert ctl.returncode == 3 and s["reason"] in ("diverging", "saturated", "adc_saturated", "overrun"), s
+    assert m["clamped_s"] < CLAMPED_BOUND and es["state"] == "IDLE", m
+    assert ctl.stderr.strip().startswith(f"control: fault {s['reason']}: ")
