@@ -344,6 +344,15 @@ class Controller:
         if stop():
             return ExitReason.STOPPED  # Ctrl-C before arming: nothing is armed
         try:
+            if arm and self.o.supervise:
+                # A beam already beyond a sensor's range (still ringing after a diverged run) would
+                # be driven by a blind observer: refuse to arm.
+                for m in self.link.recv_all():
+                    s = self._absorb(m)
+                    if s is not None and self.supervisor.at_full_scale(s.readings):
+                        self.stats.faults.append("a sensor reads at full scale before arming: the beam moves "
+                                                 "beyond the sensors' range; not armed")
+                        return ExitReason.ADC_SATURATED
             if arm:
                 self.arm()
             if on_start is not None:

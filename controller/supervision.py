@@ -139,6 +139,10 @@ class Supervisor:
             return g
         return None
 
+    def at_full_scale(self, r) -> bool:
+        """Whether any reading of ``r`` is at its sensor's full scale."""
+        return any(not -f < x < f for x, f in zip(r, self._fs))
+
     def readings(self, r):
         if not self.guards:
             return None

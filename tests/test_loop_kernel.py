@@ -297,3 +297,47 @@ def test_effective_clamp_is_the_smaller_limit(design):
         assert runtime.check_handshake(design, hs) == []  # within the 1 % tolerance
         assert runtime.effective_clamp(design, hs) == [pytest.approx(want)]
     assert runtime.effective_clamp(design, None) == [c]
+
+
+class _FakeLink:
+    """Just enough of a link for start-up logic: queued messages in, sent messages recorded."""
+
+    url = "fake://"
+
+    def __init__(self, queued):
+        self.queued, self.sent, self.handshake, self.counters = list(queued), [], None, None
+
+    def recv_all(self):
+        out, self.queued = self.queued, []
+        return out
+
+    def recv(self, timeout=None):
+        return self.queued.pop(0) if self.queued else None
+
+    def send(self, m):
+        self.sent.append(m)
+
+
+def test_a_beam_beyond_the_sensors_range_is_not_armed(design):
+    """Samples at full scale before arming (a beam still ringing after a diverged run): the run
+    ends adc_saturated, a fault, with 0 V + DISARM sent and never ARM."""
+    from controller import runtime
+    from firmware_protocol.messages import Command, CommandCode, Sample
+
+    fs = design.meta["sensor_full_scale"]
+    link = _FakeLink([Sample(1, 200, tuple([fs[0]] + [0.0] * (len(fs) - 1)))])
+    ctl = runtime.Controller(design, link, clock=FakeClock())
+    assert ctl.run() == ExitReason.ADC_SATURATED and ctl.summary()["fault"]
+    codes = [int(m.code) for m in link.sent if isinstance(m, Command)]
+    assert int(CommandCode.ARM) not in codes and int(CommandCode.DISARM) in codes
+    assert "full scale before arming" in ctl.stats.faults[0]
+
+
+def test_a_stop_before_arming_never_arms(design):
+    from controller import runtime
+    from firmware_protocol.messages import Command, CommandCode
+
+    link = _FakeLink([])
+    ctl = runtime.Controller(design, link, clock=FakeClock())
+    assert ctl.run(stop=lambda: True) == ExitReason.STOPPED
+    assert int(CommandCode.ARM) not in [int(m.code) for m in link.sent if isinstance(m, Command)]
