@@ -259,7 +259,7 @@ def run(args) -> int:
             if t.size:
                 windows[name] = (float(t[0]), float(t[0]) + duration)
             stats.append(ctl.summary())
-            if reason not in ("duration", "stopped"):
+            if runtime.ExitReason(reason).fault:
                 break
         logged = log.close()
         link.close()
@@ -340,7 +340,7 @@ def run(args) -> int:
             warnings.append(f"could not merge the recordings ({' '.join(pr.stderr.split())[-200:]}); open both: "
                             f"rerun {ctl_rrd} {plant_rrd}")
             res["rrd"] = [str(ctl_rrd), str(plant_rrd)]
-    ended_ok = all(v["reason"] in ("duration", "stopped") for v in phases.values())
+    ended_ok = all(not runtime.ExitReason(v["reason"]).fault for v in phases.values())
     if args.json:
         print(json.dumps(res, indent=2, default=float))
     else:
