@@ -292,10 +292,15 @@ def test_effective_clamp_is_the_smaller_limit(design):
     c = float(design.clamp[0])
     kinds = {"strain": InputKind.STRAIN, "displacement": InputKind.DISPLACEMENT}
     ins = tuple(InputChannel(kinds[k], f) for k, f in zip(design.meta["sensor_kinds"], design.meta["sensor_full_scale"]))
-    for limit, want in ((0.99 * c, 0.99 * c), (1.01 * c, c)):
+    lsb = 1.25 * c / 32767
+    # Protocol v2's acceptance rule: an amplifier limit from one LSB below the clamp to 1 % above.
+    for limit, want in ((c - 0.5 * lsb, c - 0.5 * lsb), (1.01 * c, c)):
         hs = Handshake((OutputChannel(1.25 * c, limit),), ins, rate_hz=5000, node_id=1, seq=0)
-        assert runtime.check_handshake(design, hs) == []  # within the 1 % tolerance
-        assert runtime.effective_clamp(design, hs) == [pytest.approx(want)]
+        assert runtime.check_handshake(design, hs) == []
+        assert runtime.effective_clamp(design, hs) == [pytest.approx(want, rel=1e-12)]
+    hs = Handshake((OutputChannel(1.25 * c, 0.99 * c),), ins, rate_hz=5000, node_id=1, seq=0)
+    assert runtime.check_handshake(design, hs)  # the amplifier would reject the largest setpoints
+    assert runtime.effective_clamp(design, hs) == [pytest.approx(0.99 * c)]
     assert runtime.effective_clamp(design, None) == [c]
 
 
