@@ -265,7 +265,9 @@ def test_a_loop_that_only_saturates_is_stopped():
     finally:
         es = stop_emulator(emu)
     s = ctl.summary()
-    assert reason == "saturated" and s["fault"], s
+    # The clamped-command guard, or the ADC guard when the sensors reach full scale first: both
+    # are supervision stops of a loop that only saturates (issue 10 added the second).
+    assert reason in ("saturated", "adc_saturated") and s["fault"], s
     assert took < 5.0
     assert s["max_sent_v"] <= d.clamp[0] and es["max_abs_voltage_v"] <= d.clamp[0]
     assert es["state"] == "IDLE"

@@ -29,6 +29,7 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from controller import runtime_design as rd
@@ -140,10 +141,20 @@ def test_a_status_that_stops_is_a_fault(design, tmp_path):
     assert es["state"] == "IDLE" and s["cycles"] < 5000 * 2.0
 
 
+def _emulator_limited_to(limit_v: float, tmp_path):
+    rig = tmp_path / "lower.toml"
+    rig.write_text(BASE.replace("[link]", f"[limits]\nvoltage = {limit_v!r}\n[link]", 1) if "[limits]" not in BASE
+                   else BASE.replace("[limits]", f"[limits]\nvoltage = {limit_v!r}", 1))
+    emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", "pty",
+                            "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    return emu, json.loads(emu.stdout.readline())["peer_url"]
+
+
 def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_path):
-    """An amplifier limited to 4158 V (1 % below the design's 4200 V clamp, within the handshake
-    tolerance) and a wild law with the clamped-command guard off: every setpoint at most 4158 V,
-    none rejected beyond the limit."""
+    """An amplifier whose limit is half an LSB of its 5250 V full scale below the design's 4200 V
+    clamp (the lowest limit protocol v2's acceptance rule takes) and a wild law with the
+    clamped-command guard off: every setpoint at most the amplifier's limit, none rejected beyond
+    it. An amplifier limited 1 % below the clamp (4158 V) is refused at the handshake, never armed."""
     import dataclasses
 
     from controller import runtime
@@ -152,13 +163,10 @@ def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_p
 
     d = runtime.RuntimeDesign.load(design[1])
     wild = dataclasses.replace(d, K=d.K * 1e6)
-    rig = tmp_path / "lower.toml"
-    rig.write_text(BASE.replace("[link]", "[limits]\nvoltage = 4158.0\n[link]", 1) if "[limits]" not in BASE
-                   else BASE.replace("[limits]", "[limits]\nvoltage = 4158.0", 1))
-    emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", "pty",
-                            "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    limit = float(d.clamp[0]) - 0.5 * 1.25 * float(d.clamp[0]) / 32767
+    limit = float(np.float32(limit))  # the handshake carries it as float32
+    emu, peer = _emulator_limited_to(limit, tmp_path)
     try:
-        peer = json.loads(emu.stdout.readline())["peer_url"]
         link = open_link(peer, role="controller")
         ctl = runtime.Controller(wild, link, options=runtime.Options(duration=0.3, saturation_time=0, supervise=False))
         ctl.connect()
@@ -171,8 +179,22 @@ def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_p
     s = ctl.summary()
     # (a stall of this loaded VM longer than the 0.2 s watchdog may end it early: the limit is the claim)
     assert reason in ("duration", "amplifier_fault", "link_loss") and s["clamped_samples"] > 0, s
-    assert s["effective_clamp_v"][0] == pytest.approx(4158.0, abs=0.01) and s["max_sent_v"] <= 4158.0 + 1e-9
-    assert es["setpoints_rejected"]["beyond_limit"] == 0 and es["max_abs_voltage_v"] <= 4158.0 + 1e-9
+    assert s["effective_clamp_v"][0] == pytest.approx(limit, abs=1e-3) and s["max_sent_v"] <= limit + 1e-9
+    assert limit < float(d.clamp[0])
+    assert es["setpoints_rejected"]["beyond_limit"] == 0 and es["max_abs_voltage_v"] <= limit + 1e-3
+
+    emu, peer = _emulator_limited_to(4158.0, tmp_path)
+    try:
+        link = open_link(peer, role="controller")
+        ctl = runtime.Controller(d, link)
+        with pytest.raises(runtime.ControlError, match="amplifier limit 4158 V"):
+            ctl.connect()
+        link.close()
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        out, _ = emu.communicate(timeout=20)
+    es = json.loads(out.strip().splitlines()[-1])
+    assert es["max_abs_voltage_v"] == 0.0 and es["state"] == "IDLE"
 
 
 def test_sighup_stops_like_sigterm(design):
