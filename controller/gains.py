@@ -65,3 +65,80 @@ def discrete_feedback_rows(omega: np.ndarray, R: float, dt: float) -> tuple[np.n
         k = np.linalg.solve(R * dt + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
         kp[i], kv[i] = k[0, 0], k[0, 1]
     return kp, kv
+
+
+# ---------------------------------------------------------------------- delay-robust gains
+#
+# The runtime predicts one sample of delay away (the command computed from sample k is held from
+# sample k+1 on). A setpoint that misses its step adds whole samples of delay the prediction does
+# not know about. For a lightly damped mode that turns ``theta = w dt`` radians a sample, ``l``
+# extra samples rotate the feedback's phase by ``l theta``; small-gain damping is proportional to
+# the cosine of that phase error, so one feedback can damp the mode for every delay 0..L only if
+# the phases 0, theta, ..., L theta fit in a half plane: ``L theta < pi``, i.e. ``f < f_s / (2 L)``.
+# For L = 1 that is the Nyquist frequency itself; for L = 2 a quarter of the loop rate.
+
+
+def delay_loop_matrices(w: float, dt: float, kp: np.ndarray, kv: np.ndarray, late: int,
+                        zeta: float = 0.0) -> np.ndarray:
+    """Batched one-step maps (N, 3 + late, 3 + late) of one mode ``u'' + 2 zeta w u' + w^2 u = f``
+    under ``f = -(kp u + kv u')`` on the state predicted one sample ahead (as the runtime does),
+    when the plant holds the command ``late`` samples older than the prediction assumes. State
+    ``[u, u', c_0 .. c_late]``, ``c_0`` the newest command, ``c_late`` the one the plant holds."""
+    from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+
+    Ad, Bd = zoh(modal_state_matrix(np.array([w]), zeta), modal_input_matrix(np.array([[1.0]])), dt)
+    kp, kv = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kv, float))
+    K = np.stack([kp, kv], axis=1)
+    d = 3 + late
+    M = np.zeros((len(kp), d, d))
+    M[:, :2, :2] = Ad
+    M[:, :2, 2 + late] = Bd[:, 0]
+    M[:, 2, :2] = -K @ Ad  # the command from the prediction x_k+1 = Ad x_k + Bd c_0
+    M[:, 2, 2] = -(K @ Bd)[:, 0]
+    for j in range(1, late + 1):
+        M[:, 2 + j, 1 + j] = 1.0
+    return M
+
+
+def worst_decay_rate(w: float, dt: float, kp, kv, late_samples: int, zeta: float = 0.0) -> np.ndarray:
+    """Slowest decay rate [1/s] over 0..``late_samples`` extra samples of delay of the loop of
+    :func:`delay_loop_matrices` (negative: the mode grows for some delay), per gain pair."""
+    out = None
+    for late in range(late_samples + 1):
+        rho = np.abs(np.linalg.eigvals(delay_loop_matrices(w, dt, kp, kv, late, zeta))).max(axis=1)
+        r = -np.log(np.maximum(rho, 1e-300)) / dt
+        out = r if out is None else np.minimum(out, r)
+    return out
+
+
+def robust_feedback_rows(omega: np.ndarray, R: float, dt: float, late_samples: int = 2,
+                         zeta: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per mode, the gains ``(kp, kv)`` of ``f = -(kp u + kv u')`` that maximise the worst decay
+    rate over 0..``late_samples`` extra samples of delay (the delay-augmented single-mode loop of
+    :func:`delay_loop_matrices`), among gains no larger than the sampled LQR's for weighting ``R``
+    (so ``R`` still bounds the effort), and that worst rate [1/s].
+
+    Search: gains ``g w (w sin(phi) u + cos(phi) u')`` (``phi = 0`` is pure velocity feedback)
+    over ``g`` from 1e-3 to 1 times the LQR's and every phase, then a finer grid around the best;
+    the LQR gains themselves are a candidate, so the result is never worse than the LQR's worst."""
+    w_all = np.asarray(omega, float)
+    kpL, kvL = discrete_feedback_rows(w_all, R, dt)
+    kp_out, kv_out, rate_out = np.empty_like(w_all), np.empty_like(w_all), np.empty_like(w_all)
+    for i, w in enumerate(w_all):
+        gL = np.hypot(kpL[i] / w, kvL[i]) / w
+        lg = np.linspace(-3.0, 0.0, 31)
+        ph = np.linspace(-np.pi, np.pi, 144, endpoint=False)
+        best = (worst_decay_rate(w, dt, kpL[i], kvL[i], late_samples, zeta)[0], kpL[i], kvL[i])
+        for _ in range(3):  # coarse grid, then two finer ones around the best cell
+            G, P = np.meshgrid(gL * 10.0 ** lg, ph)
+            kp, kv = G.ravel() * w * w * np.sin(P.ravel()), G.ravel() * w * np.cos(P.ravel())
+            r = worst_decay_rate(w, dt, kp, kv, late_samples, zeta)
+            j = int(np.argmax(r))
+            if r[j] > best[0]:
+                best = (float(r[j]), float(kp[j]), float(kv[j]))
+            g0, p0 = np.log10(G.ravel()[j] / gL), P.ravel()[j]
+            dlg, dph = (lg[1] - lg[0]), (ph[1] - ph[0])
+            lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 11), -3.0, 0.0)
+            ph = np.linspace(p0 - dph, p0 + dph, 11)
+        rate_out[i], kp_out[i], kv_out[i] = best
+    return kp_out, kv_out, rate_out

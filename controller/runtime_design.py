@@ -89,14 +89,55 @@ def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0) -> np.
     return M
 
 
-def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> float:
-    """Spectral radius of one full time-sharing cycle of the sampled closed loop."""
+def cycle_map(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> np.ndarray:
+    """The map of one full time-sharing cycle of the sampled closed loop (see
+    :func:`closed_loop_step`); one step when there is a single window."""
     iv = d.interval_steps if interval_steps is None else interval_steps
     maps = [closed_loop_step(Ap, Bp, Cp, d, w, late) for w in range(d.n_windows)]
     P = np.eye(maps[0].shape[0])
     for M in maps:
         P = np.linalg.matrix_power(M, iv if d.n_windows > 1 else 1) @ P
-    return float(np.max(np.abs(np.linalg.eigvals(P))))
+    return P
+
+
+def cycle_seconds(d: RuntimeDesign, interval_steps: int | None = None) -> float:
+    """Duration [s] of the cycle of :func:`cycle_map`."""
+    iv = d.interval_steps if interval_steps is None else interval_steps
+    return (d.n_windows * iv if d.n_windows > 1 else 1) * d.dt
+
+
+def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> float:
+    """Spectral radius of one full time-sharing cycle of the sampled closed loop."""
+    return float(np.max(np.abs(np.linalg.eigvals(cycle_map(Ap, Bp, Cp, d, interval_steps, late)))))
+
+
+def mode_decay_rates(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, interval_steps: int | None = None,
+                     late: int = 0) -> np.ndarray:
+    """Closed-loop decay rate [1/s] of each plant mode (``omega`` [rad/s], the plant's modes in
+    the order of ``Ap``), controlled or not: ``-ln|lambda| / T_cycle`` of the slowest eigenvalue
+    of the cycle map that belongs to the mode.
+
+    An eigenvalue belongs to the plant mode holding most of its eigenvector's modal energy
+    ``w^2 |u|^2 + |u'|^2``, unless the estimation error (observer minus plant, on the modes both
+    model) holds more: that is an observer pole, no mode's. A mode no eigenvalue belongs to (it
+    shares all its eigenvalues with other modes) takes the eigenvalue it has the largest share in."""
+    P = cycle_map(Ap, Bp, Cp, d, interval_steps, late)
+    lam, V = np.linalg.eig(P)
+    rates = -np.log(np.maximum(np.abs(lam), 1e-300)) / cycle_seconds(d, interval_steps)
+    n, n_o = len(omega), d.n_states // 2
+    w = np.asarray(omega, float)[:, None]
+    E = w**2 * np.abs(V[:n]) ** 2 + np.abs(V[n:2 * n]) ** 2  # (n, N) modal energy per eigenvector
+    k = min(n, n_o)
+    xh = V[2 * n:2 * n + 2 * n_o]
+    err = (w[:k] ** 2 * np.abs(xh[:k] - V[:k]) ** 2 + np.abs(xh[n_o:n_o + k] - V[n:n + k]) ** 2).sum(axis=0)
+    owner = np.argmax(E, axis=0)
+    plant = E.sum(axis=0) >= err
+    out = np.empty(n)
+    share = E / np.maximum(E.sum(axis=0), 1e-300)
+    for i in range(n):
+        mine = plant & (owner == i)
+        out[i] = rates[mine].min() if mine.any() else rates[int(np.argmax(share[i]))]
+    return out
 
 
 def plant_matrices(truth, dt: float, sensors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,6 +157,24 @@ def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
     return max(n, m, 1)
 
 
+#: A mode below the Nyquist frequency is controlled (by default, ``gains = "robust"``) when its
+#: delay-robust gains damp it, in the worst of 0..late_samples late setpoints, at least at this
+#: equivalent damping ratio (rate / w). Near ``f_s / (2 L)`` the best worst case tends to 0: the
+#: threshold keeps modes whose damping would vanish under any model error out of the windows (each
+#: window costs the others a share of the time). 0.2 % is the damping of a bare steel beam.
+MIN_ROBUST_DAMPING = 0.002
+
+
+def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float, m: int) -> int:
+    """The leading modes below the Nyquist frequency ``rate / 2`` whose delay-robust worst decay
+    rate ``worst_rate`` [1/s] is at least ``MIN_ROBUST_DAMPING * omega`` (a prefix: the
+    time-sharing windows are consecutive modes); at least ``m``."""
+    w = np.asarray(omega, float)[:len(worst_rate)]
+    ok = (w / (2 * np.pi) < rate / 2) & (np.asarray(worst_rate) >= MIN_ROBUST_DAMPING * w)
+    n = int(np.argmin(ok)) if not ok.all() else len(ok)
+    return max(n, m, 1)
+
+
 def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
           interval_steps: int | None = None) -> RuntimeDesign:
     """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``)."""
@@ -129,7 +188,17 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     design = truthmod.build(rig, EmulatorConfig())  # the design model, in the rig's numbering
     m = design.Bv.shape[1]
     n_all = design.n_modes
-    n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
+    R = rig.control.weighting
+    late_max = int(getattr(ob, "late_samples", 2))
+    zeta = rig.control.damping
+    robust = None
+    if ob.gains == "robust":
+        # Delay-robust gains for every mode below the Nyquist frequency (and any asked for above).
+        n_r = max(int(np.sum(design.omega / (2 * np.pi) < rate / 2)), ob.control_modes, rig.control.modes, m)
+        robust = gains.robust_feedback_rows(design.omega[:min(n_r, n_all)], R, dt, late_max, zeta)
+        n_c = ob.control_modes or rig.control.modes or robust_control_modes(design.omega, robust[2], rate, m)
+    else:
+        n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
     n_c = min(n_c, n_all)
     # Observer: every design mode when there are few (then the design model has no observation
     # spillover at all, which is what makes the loop robust to a late setpoint), else those below
@@ -158,82 +227,109 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         rn = np.where(rn > 0, rn, (1e-6 * np.array([s.full_scale for s in rig.sensors])) ** 2)
     L = kalman_gain(A, C, Q, np.diag(rn))
 
-    # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
-    R = rig.control.weighting
-    rows = (gains.discrete_feedback_rows(design.omega[:n_c], R, dt) if ob.gains == "discrete"
-            else gains.feedback_rows(design.omega[:n_c], R))
-    Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
-    law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, rows=rows)
-    mpv = _mpv(rig)
-    W = len(law.windows)
-    K = np.zeros((W, m, 2 * n_o))
-    for i, win in enumerate(law.windows):
-        Kv = win.K / mpv[:, None]  # moments -> volts
-        K[i, :, :n_c] = Kv[:, :n_c]
-        K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
-    from plant_emulator.beam import build as build_beam
-
-    vlim = build_beam(rig.beam).voltage_limits.astype(float)
-    if rig.limits.voltage:
-        vlim = np.minimum(vlim, rig.limits.voltage)
-
-    meta = {
-        "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,
-        "weighting": R, "gains": ob.gains, "control_modes": n_c, "observer_modes": n_o,
-        "design_modes": n_all, "windows": [[k + 1 for k in w.modes] for w in law.windows],
-        "window_condition": [w.condition for w in law.windows],
-        "frequencies_hz": (design.omega[:n_o] / (2 * np.pi)).tolist(),
-        "actuator_elements": [a.element for a in rig.beam.actuators],
-        "moment_per_volt": mpv.tolist(),
-        "sensor_kinds": [s.kind for s in rig.sensors],
-        "sensor_full_scale": [s.full_scale for s in rig.sensors],
-        "sensor_places": [s.element if s.kind == "strain" else s.node for s in rig.sensors],
-        "process_noise": q, "measurement_noise": rn.tolist(),
-        "node_id": rig.link.node_id, "loss_periods": rig.link.loss_periods,
-        "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
-                       "duration": rig.excitation.duration},
-    }
-    d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
-
-    # Interval: among whole-step intervals whose loop on the whole design plant has no growing
-    # mode, the one whose controlled modes decay fastest in the worst of three timings: nominal,
-    # and every setpoint one or two samples late (a loaded host; switching near modal periods makes some
-    # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
-    # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
-    zeta = rig.control.damping
     design_d = replace(design, zeta=np.full(design.n_modes, zeta))
     Ap, Bp, Cp = plant_matrices(design_d, dt, rig.sensors)
+
+    def assemble(n_c: int) -> RuntimeDesign:
+        """Law, windows and interval for the first ``n_c`` modes."""
+        # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
+        if robust is not None:
+            rows = (robust[0][:n_c], robust[1][:n_c])
+        elif ob.gains == "discrete":
+            rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
+        else:
+            rows = gains.feedback_rows(design.omega[:n_c], R)
+        Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
+        law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, rows=rows)
+        mpv = _mpv(rig)
+        W = len(law.windows)
+        K = np.zeros((W, m, 2 * n_o))
+        for i, win in enumerate(law.windows):
+            Kv = win.K / mpv[:, None]  # moments -> volts
+            K[i, :, :n_c] = Kv[:, :n_c]
+            K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
+        from plant_emulator.beam import build as build_beam
+
+        vlim = build_beam(rig.beam).voltage_limits.astype(float)
+        if rig.limits.voltage:
+            vlim = np.minimum(vlim, rig.limits.voltage)
+
+        meta = {
+            "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,
+            "weighting": R, "gains": ob.gains, "late_samples": late_max, "control_modes": n_c, "observer_modes": n_o,
+            "design_modes": n_all, "windows": [[k + 1 for k in w.modes] for w in law.windows],
+            "window_condition": [w.condition for w in law.windows],
+            "frequencies_hz": (design.omega[:n_o] / (2 * np.pi)).tolist(),
+            "actuator_elements": [a.element for a in rig.beam.actuators],
+            "moment_per_volt": mpv.tolist(),
+            "sensor_kinds": [s.kind for s in rig.sensors],
+            "sensor_full_scale": [s.full_scale for s in rig.sensors],
+            "sensor_places": [s.element if s.kind == "strain" else s.node for s in rig.sensors],
+            "process_noise": q, "measurement_noise": rn.tolist(),
+            "node_id": rig.link.node_id, "loss_periods": rig.link.loss_periods,
+            "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
+                           "duration": rig.excitation.duration},
+        }
+        d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
+
+        # Interval: among whole-step intervals whose loop on the whole design plant has no growing
+        # mode, the one whose controlled modes decay fastest in the worst of three timings: nominal,
+        # and every setpoint one or two samples late (a loaded host; switching near modal periods makes some
+        # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
+        # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
+        ctl = _truncated(design_d, n_c)
+        Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
+        cycle = lambda c: c * W * dt  # noqa: E731
+        rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
+        if W == 1:
+            best = 1
+        elif interval_steps:
+            best = int(interval_steps)
+        else:
+            top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
+            cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
+            scan = {}
+            for c in cands:
+                c = int(c)
+                ra = closed_loop_radius(Ap, Bp, Cp, d, c)
+                worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in range(late_max + 1))
+                scan[c] = (ra, worst)
+            # Prefer intervals where no mode of the whole plant grows in any of the timings.
+            held = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL and v[1] > 0
+                    and all(closed_loop_radius(Ap, Bp, Cp, d, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1))]
+            ok = held or [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
+            best = max(ok, key=lambda c: scan[c][1])
+            d.meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
+                                       for c, v in scan.items()}
+        d.interval_steps = best
+        d.meta["interval_steps"] = best
+        d.meta["interval_s"] = best * dt
+        return d
+
+    # With the default mode choice, the single-mode robust prediction is checked on the whole loop
+    # (observer, time sharing, spillover): while some timing of 0..late_samples makes it grow, the
+    # highest controlled mode becomes observed only.
+    auto = robust is not None and not (ob.control_modes or rig.control.modes)
+    while True:
+        d = assemble(n_c)
+        if not auto or n_c <= max(m, 1) or _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max):
+            break
+        n_c -= 1
+    W = d.n_windows
     ctl = _truncated(design_d, n_c)
     Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
     cycle = lambda c: c * W * dt  # noqa: E731
-    rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
-    if W == 1:
-        best = 1
-    elif interval_steps:
-        best = int(interval_steps)
-    else:
-        top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
-        cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
-        scan = {}
-        for c in cands:
-            c = int(c)
-            ra = closed_loop_radius(Ap, Bp, Cp, d, c)
-            worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in (0, 1, 2))
-            scan[c] = (ra, worst)
-        ok = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
-        best = max(ok, key=lambda c: scan[c][1])
-        d.meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
-                                   for c, v in scan.items()}
-    d.interval_steps = best
-    d.meta["interval_steps"] = best
-    d.meta["interval_s"] = best * dt
+    best = d.interval_steps
     d.meta["stability"] = {"design": _stability(Ap, Bp, Cp, Ac, Bc, Cc, d, cycle(best))}
     d.meta["stability"]["design"]["assumed_damping"] = zeta
+    d.meta["modes"] = mode_report(Ap, Bp, Cp, d, design_d.omega, design_d.zeta, n_c, n_o, late_max,
+                                  None if robust is None else robust[2])
     if check_truth and rig.emulator:
         truth = truthmod.build(rig)
         At, Bt, Ct = plant_matrices(truth, dt, rig.sensors)
         rt = closed_loop_radius(At, Bt, Ct, d)
         d.meta["stability"]["truth"] = {"radius": rt, "stable": bool(rt <= 1 + GROWTH_TOL), "modes": truth.n_modes}
+        d.meta["truth_modes"] = mode_report(At, Bt, Ct, d, truth.omega, truth.zeta, n_c, n_o, late_max)
     obs = np.linalg.eigvals(A @ (np.eye(2 * n_o) - L @ C))
     d.meta["observer_poles"] = {
         "discrete_abs": sorted(np.abs(obs).tolist()),
@@ -247,6 +343,36 @@ MAX_FULL_OBSERVER = 20
 
 #: A radius above 1 + this is a growing mode (the design model's uncontrolled modes sit at 1).
 GROWTH_TOL = 1e-9
+
+
+def _holds(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int) -> bool:
+    """Whether the design's loop decays on its controlled modes and grows on no mode of the whole
+    design plant (``omega`` [rad/s]), on time and with every setpoint 1..``late_max`` samples late."""
+    rates = [mode_decay_rates(Ap, Bp, Cp, d, omega, late=k) for k in range(late_max + 1)]
+    return all(closed_loop_radius(Ap, Bp, Cp, d, late=k) <= 1 + GROWTH_TOL for k in range(late_max + 1)) and \
+        all(np.all(r[:n_c] > 0) for r in rates)
+
+
+def mode_report(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, zeta: np.ndarray, n_c: int, n_o: int,
+                late_max: int, robust_worst: np.ndarray | None = None) -> list[dict]:
+    """Every plant mode (design or truth model ``Ap, Bp, Cp`` with ``omega`` [rad/s] and ``zeta``):
+    frequency, samples a period, role (``controlled`` by the law, ``observed only`` by the Kalman
+    filter, or ``residual``: outside the design model's observer), open-loop decay rate
+    ``zeta w`` and closed-loop decay rate [1/s] with setpoints on time and 1..``late_max`` late."""
+    rate_hz = 1.0 / d.dt
+    late = [mode_decay_rates(Ap, Bp, Cp, d, omega, late=k) for k in range(late_max + 1)]
+    out = []
+    for i, w in enumerate(np.asarray(omega, float)):
+        f = w / (2 * np.pi)
+        row = {"mode": i + 1, "frequency_hz": float(f), "samples_per_period": float(rate_hz / f),
+               "above_nyquist": bool(f >= rate_hz / 2),
+               "role": "controlled" if i < n_c else "observed only" if i < n_o else "residual",
+               "open_loop_decay_rate": float(zeta[i] * w), "decay_rate": float(late[0][i]),
+               "late_decay_rates": [float(r[i]) for r in late[1:]]}
+        if robust_worst is not None and i < len(robust_worst):
+            row["robust_gain_worst_rate"] = float(robust_worst[i])
+        out.append(row)
+    return out
 
 
 def _truncated(truth, n: int):

@@ -147,14 +147,19 @@ class ObserverConfig:
     the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = those below an eighth of the loop
     rate, at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
     [N/sqrt(kg) per sqrt(Hz)] on each mode. ``measurement_noise``: RMS sensor noise in the
-    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "discrete"
-    (LQR of the sampled modal model, default) or "continuous" (the paper's eqs. 22-23 as they are)."""
+    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "robust"
+    (default: per mode the gains, no larger than the sampled LQR's, that damp it fastest in the worst
+    of 0..``late_samples`` late setpoints; the law then controls every mode below the Nyquist
+    frequency that such gains damp), "discrete" (LQR of the sampled modal model) or "continuous"
+    (the paper's eqs. 22-23 as they are). ``late_samples``: setpoint delay beyond the predicted
+    sample the design must tolerate (0-3)."""
 
     modes: int = 0
     control_modes: int = 0
     process_noise: float = 1e-4
     measurement_noise: float = 0.0
-    gains: str = "discrete"
+    gains: str = "robust"
+    late_samples: int = 2
 
 
 @dataclass
@@ -480,7 +485,8 @@ def _observer_config(r: _Reader, t: dict) -> ObserverConfig:
         control_modes=r.value(t, "control_modes", p, int, d.control_modes, nonneg=True),
         process_noise=r.value(t, "process_noise", p, float, d.process_noise, positive=True),
         measurement_noise=r.value(t, "measurement_noise", p, float, d.measurement_noise, nonneg=True),
-        gains=r.value(t, "gains", p, str, d.gains, choices=("discrete", "continuous")),
+        gains=r.value(t, "gains", p, str, d.gains, choices=("robust", "discrete", "continuous")),
+        late_samples=r.value(t, "late_samples", p, int, d.late_samples, choices=(0, 1, 2, 3)),
     )
 
 

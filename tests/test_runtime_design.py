@@ -118,10 +118,14 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     assert st["stable"] and st["robust_to_late_setpoints"]
     assert st["controlled_radius"] < 0.99
     # Controlling the third mode too (978 Hz, five samples a period at 5 kHz) with a weighting this
-    # small asks for gains the sampled loop cannot hold: the check refuses it.
+    # small asks, with the sampled LQR's gains, for gains the sampled loop cannot hold: the check
+    # refuses it. (The default delay-robust gains pick smaller ones that it holds: issue 16.)
     p = tmp_path / "wild.toml"
     text = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
-    p.write_text(text.replace("weighting = 50.0", "weighting = 1e-3") + "\n[observer]\ncontrol_modes = 3\n")
+    wild = text.replace("weighting = 50.0", "weighting = 1e-3") + "\n[observer]\ncontrol_modes = 3\n"
+    p.write_text(wild)
+    assert rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]
+    p.write_text(wild + 'gains = "discrete"\n')
     assert not rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]
     proc = cli("control", str(p), "--link", "loop://")
     assert proc.returncode == 2 and "refusing to arm" in proc.stderr and "unstable" in proc.stderr
