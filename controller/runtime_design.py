@@ -113,30 +113,41 @@ def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None 
 
 def mode_decay_rates(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, interval_steps: int | None = None,
                      late: int = 0) -> np.ndarray:
-    """Closed-loop decay rate [1/s] of each plant mode (``omega`` [rad/s], the plant's modes in
-    the order of ``Ap``), controlled or not: ``-ln|lambda| / T_cycle`` of the slowest eigenvalue
-    of the cycle map that belongs to the mode.
+    """Closed-loop decay rate [1/s] of each plant mode (``omega`` [rad/s], the modes of the modal
+    plant ``Ap, Bp, Cp`` in order), controlled or not: ``-ln|lambda| / T_cycle`` of the slower of
+    the two eigenvalues of the whole loop's cycle map that belong to the mode.
 
-    An eigenvalue belongs to the plant mode holding most of its eigenvector's modal energy
-    ``w^2 |u|^2 + |u'|^2``, unless the estimation error (observer minus plant, on the modes both
-    model) holds more: that is an observer pole, no mode's. A mode no eigenvalue belongs to (it
-    shares all its eigenvalues with other modes) takes the eigenvalue it has the largest share in."""
+    Belonging: each eigenvector's modal energy ``w^2 |u|^2 + |u'|^2`` per plant mode, and that of
+    the estimation error (observer minus plant, on the modes both model), as shares of the whole;
+    each mode takes two eigenvalues, the observer ``2 n_o``, the queue of commands the rest, in
+    the one-to-one assignment of largest total share (scipy's linear_sum_assignment). A controlled
+    mode's eigenvector also carries the forced response of undamped modes its window's command
+    spills into, often with more energy than the mode itself: the assignment gives those modes
+    their own eigenvalues and the controlled mode its own."""
+    from scipy.optimize import linear_sum_assignment
+
     P = cycle_map(Ap, Bp, Cp, d, interval_steps, late)
     lam, V = np.linalg.eig(P)
     rates = -np.log(np.maximum(np.abs(lam), 1e-300)) / cycle_seconds(d, interval_steps)
-    n, n_o = len(omega), d.n_states // 2
+    n, n_o, N = len(omega), d.n_states // 2, len(lam)
     w = np.asarray(omega, float)[:, None]
-    E = w**2 * np.abs(V[:n]) ** 2 + np.abs(V[n:2 * n]) ** 2  # (n, N) modal energy per eigenvector
+    w_o = 2 * np.pi * np.asarray(d.meta.get("frequencies_hz", []), float)[:n_o]
+    w_o = w_o[:, None] if len(w_o) == n_o else np.ones((n_o, 1))
+    E = w**2 * np.abs(V[:n]) ** 2 + np.abs(V[n:2 * n]) ** 2  # (n, N)
+    e = V[2 * n:2 * n + 2 * n_o].copy()
     k = min(n, n_o)
-    xh = V[2 * n:2 * n + 2 * n_o]
-    err = (w[:k] ** 2 * np.abs(xh[:k] - V[:k]) ** 2 + np.abs(xh[n_o:n_o + k] - V[n:n + k]) ** 2).sum(axis=0)
-    owner = np.argmax(E, axis=0)
-    plant = E.sum(axis=0) >= err
-    out = np.empty(n)
-    share = E / np.maximum(E.sum(axis=0), 1e-300)
-    for i in range(n):
-        mine = plant & (owner == i)
-        out[i] = rates[mine].min() if mine.any() else rates[int(np.argmax(share[i]))]
+    e[:k] -= V[:k]
+    e[n_o:n_o + k] -= V[n:n + k]
+    err = (w_o**2 * np.abs(e[:n_o]) ** 2 + np.abs(e[n_o:]) ** 2).sum(axis=0)  # (N,)
+    tot = np.maximum(E.sum(axis=0) + err, 1e-300)
+    score = np.zeros((N, N))
+    score[:, :2 * n] = np.repeat(E / tot, 2, axis=0).T  # columns 2i, 2i+1: mode i
+    score[:, 2 * n:2 * n + 2 * n_o] = (err / tot)[:, None]
+    rows, cols = linear_sum_assignment(score, maximize=True)
+    out = np.full(n, np.inf)
+    for r, c in zip(rows, cols):
+        if c < 2 * n:
+            out[c // 2] = min(out[c // 2], rates[r])
     return out
 
 
@@ -309,10 +320,18 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     # With the default mode choice, the single-mode robust prediction is checked on the whole loop
     # (observer, time sharing, spillover): while some timing of 0..late_samples makes it grow, the
     # highest controlled mode becomes observed only.
+    # When the rig also describes the plant it runs on ([emulator]: the emulator's truth model), the
+    # loop on that plant must not grow either: a mode whose model is too far from the plant's (the
+    # paper's 3-element lumped mesh puts mode 3 at 978 Hz where a fine mesh has 1.8 kHz) is then left
+    # observed only rather than driven with the wrong phase.
+    truth = truthmod.build(rig) if check_truth and rig.emulator else None
+    At, Bt, Ct = plant_matrices(truth, dt, rig.sensors) if truth is not None else (None, None, None)
     auto = robust is not None and not (ob.control_modes or rig.control.modes)
     while True:
         d = assemble(n_c)
-        if not auto or n_c <= max(m, 1) or _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max):
+        if not auto or n_c <= max(m, 1) or (
+                _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max)
+                and (truth is None or closed_loop_radius(At, Bt, Ct, d) <= 1 + GROWTH_TOL)):
             break
         n_c -= 1
     W = d.n_windows
@@ -324,12 +343,11 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     d.meta["stability"]["design"]["assumed_damping"] = zeta
     d.meta["modes"] = mode_report(Ap, Bp, Cp, d, design_d.omega, design_d.zeta, n_c, n_o, late_max,
                                   None if robust is None else robust[2])
-    if check_truth and rig.emulator:
-        truth = truthmod.build(rig)
-        At, Bt, Ct = plant_matrices(truth, dt, rig.sensors)
+    if truth is not None:
         rt = closed_loop_radius(At, Bt, Ct, d)
         d.meta["stability"]["truth"] = {"radius": rt, "stable": bool(rt <= 1 + GROWTH_TOL), "modes": truth.n_modes}
         d.meta["truth_modes"] = mode_report(At, Bt, Ct, d, truth.omega, truth.zeta, n_c, n_o, late_max)
+        d.meta["stability"]["truth"]["above_nyquist_min_rate_ratio"] = spillover_ratio(d.meta["truth_modes"])
     obs = np.linalg.eigvals(A @ (np.eye(2 * n_o) - L @ C))
     d.meta["observer_poles"] = {
         "discrete_abs": sorted(np.abs(obs).tolist()),
@@ -360,6 +378,7 @@ def mode_report(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, zeta: np.ndarra
     filter, or ``residual``: outside the design model's observer), open-loop decay rate
     ``zeta w`` and closed-loop decay rate [1/s] with setpoints on time and 1..``late_max`` late."""
     rate_hz = 1.0 / d.dt
+    T = cycle_seconds(d)
     late = [mode_decay_rates(Ap, Bp, Cp, d, omega, late=k) for k in range(late_max + 1)]
     out = []
     for i, w in enumerate(np.asarray(omega, float)):
@@ -367,12 +386,30 @@ def mode_report(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, zeta: np.ndarra
         row = {"mode": i + 1, "frequency_hz": float(f), "samples_per_period": float(rate_hz / f),
                "above_nyquist": bool(f >= rate_hz / 2),
                "role": "controlled" if i < n_c else "observed only" if i < n_o else "residual",
-               "open_loop_decay_rate": float(zeta[i] * w), "decay_rate": float(late[0][i]),
-               "late_decay_rates": [float(r[i]) for r in late[1:]]}
+               "open_loop_decay_rate_per_s": float(zeta[i] * w), "decay_rate_per_s": float(late[0][i]),
+               "late_decay_rates_per_s": [float(r[i]) for r in late[1:]],
+               # A mode that loses more than 1e-6 of its amplitude per cycle on its own (the truth
+               # model's MHz modes) sits in the cycle map's cluster of eigenvalues near 0, where
+               # which eigenvalue is whose cannot be resolved in double precision.
+               "resolved": bool(zeta[i] * w * T < RESOLVED_DECAY)}
         if robust_worst is not None and i < len(robust_worst):
-            row["robust_gain_worst_rate"] = float(robust_worst[i])
+            row["robust_gain_worst_rate_per_s"] = float(robust_worst[i])
         out.append(row)
     return out
+
+
+#: Open-loop decay per cycle (``zeta w T``, in e-folds) above which a mode's rate is not resolved.
+RESOLVED_DECAY = float(np.log(1e6))
+
+
+def spillover_ratio(modes: list[dict]) -> float | None:
+    """The bound on control spillover into the modes above the Nyquist frequency: the smallest
+    ratio, over those modes and every timing, of the closed-loop decay rate to the open-loop one
+    (1: untouched; below 1: spillover takes some of their damping; negative: it drives them).
+    None when no such mode has damping to compare with."""
+    r = [min([x["decay_rate_per_s"], *x["late_decay_rates_per_s"]]) / x["open_loop_decay_rate_per_s"]
+         for x in modes if x["above_nyquist"] and x["open_loop_decay_rate_per_s"] > 0 and x["resolved"]]
+    return float(min(r)) if r else None
 
 
 def _truncated(truth, n: int):

@@ -36,7 +36,32 @@ def describe(meta: dict) -> list[str]:
     lines.append("  observer poles (slowest): " + ", ".join(
         f"{abs(complex(*p)) / 6.283185:.0f} Hz zeta {-p[0] / max(abs(complex(*p)), 1e-12):.2f}" for p in slow))
     lines.append("  clamps [V]: " + ", ".join(f"{c:.0f}" for c in meta["clamp_v"]))
+    lines += mode_table(meta.get("modes", []), "design model", meta.get("late_samples", 2))
+    if meta.get("truth_modes"):
+        lines += mode_table(meta["truth_modes"], "emulator's truth model", meta.get("late_samples", 2))
     return lines
+
+
+def mode_table(modes: list[dict], which: str, late: int) -> list[str]:
+    """Every mode's role and closed-loop decay rate [1/s] (on time, then 1..late samples late)."""
+    if not modes:
+        return []
+    head = " / ".join(["on time"] + [f"{k} late" for k in range(1, late + 1)])
+    out = [f"  every mode on the {which}: decay rate [1/s] control off -> on ({head})"]
+    shown = modes if len(modes) <= 12 else modes[:10]
+    for r in shown:
+        lat = " / ".join(f"{x:.1f}" for x in [r["decay_rate_per_s"], *r["late_decay_rates_per_s"]])
+        out.append(f"    {r['mode']:3d} {r['frequency_hz']:8.1f} Hz {r['samples_per_period']:6.1f} samples/period "
+                   f"{r['role']:13s}{' (above Nyquist)' if r['above_nyquist'] else '':16s} "
+                   f"{r['open_loop_decay_rate_per_s']:7.1f} -> {lat}")
+    rest = modes[len(shown):]
+    if rest and any(r["open_loop_decay_rate_per_s"] > 0 and r.get("resolved", True) for r in rest):
+        ratio = min(min([r["decay_rate_per_s"], *r["late_decay_rates_per_s"]]) / r["open_loop_decay_rate_per_s"]
+                    for r in rest if r["open_loop_decay_rate_per_s"] > 0 and r.get("resolved", True))
+        out.append(f"    ... modes {rest[0]['mode']}-{rest[-1]['mode']} ({rest[0]['frequency_hz']:.0f} Hz and up, {rest[0]['role']}): "
+                   f"decay rate with control at least {ratio:.2f} of its open-loop rate where the cycle map resolves "
+                   "it (--json lists them all)")
+    return out
 
 
 def run(args) -> int:
@@ -48,7 +73,9 @@ def run(args) -> int:
     d.meta["clamp_v"] = d.clamp.tolist()
     d.save(args.output)
     if args.json:
-        print(json.dumps({**d.meta, "file": args.output}, indent=2))
+        st = d.meta["stability"]["design"]
+        print(json.dumps({**d.meta, "cycle_radius": st["radius"], "cycle_s": st["cycle_s"], "file": args.output},
+                         indent=2))
     else:
         print("\n".join(describe(d.meta)))
         print(f"  written to {args.output}")

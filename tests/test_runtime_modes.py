@@ -1,0 +1,183 @@
+"""Issue 16: the runtime design damps every mode below the Nyquist frequency that a delay-robust
+law can damp, and reports every mode's closed-loop decay rate, checked here against simulations
+of the loop's own arithmetic on the emulator's exact stepper."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller import gains, runtime, runtime_design as rd
+from firmware_protocol.messages import Sample
+from plant_emulator import rig as rigmod, truth as truthmod
+from plant_emulator.rig import EmulatorConfig
+from plant_emulator.sensors import output_matrix
+
+MISMATCH = """
+[emulator]
+refine = 10
+mass_matrix = "consistent"
+damping = 0.003
+stiffness_error = -0.10
+mass_error = 0.05
+"""
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return rigmod.load("steel-cantilever")
+
+
+@pytest.fixture(scope="module")
+def designs(rig):
+    return {rate: rd.build(rig, rate) for rate in (5000, 10000, 20000)}
+
+
+def test_half_plane_limit_of_delay_robust_gains():
+    """One feedback damps a mode for every delay 0..L samples only below f_s / (2 L) (the phases
+    0, theta, .., L theta must fit in a half plane): at 5 kHz with L = 2, 978 Hz (below 1250 Hz)
+    gets a positive worst-case rate, 1508 Hz and 1933 Hz (above) none worth the name; with L = 1
+    the limit is the Nyquist frequency and both become dampable."""
+    w = 2 * np.pi * np.array([977.7, 1508.2, 1932.8])
+    _, _, worst2 = gains.robust_feedback_rows(w, 50.0, 2e-4, late_samples=2)
+    assert worst2[0] > rd.MIN_ROBUST_DAMPING * w[0]
+    # Above the limit the best is the smallest gain tried, within 1e-4 of w of neutral.
+    assert np.all(worst2[1:] < 1e-4 * w[1:])
+    _, _, worst1 = gains.robust_feedback_rows(w, 50.0, 2e-4, late_samples=1)
+    assert np.all(worst1 > rd.MIN_ROBUST_DAMPING * w)
+
+
+def test_robust_gains_never_worse_than_the_lqr_and_bounded_by_it():
+    w, dt = 2 * np.pi * np.array([137.7, 569.8, 977.7]), 2e-4
+    kp, kv, worst = gains.robust_feedback_rows(w, 50.0, dt)
+    kpL, kvL = gains.discrete_feedback_rows(w, 50.0, dt)
+    for i in range(3):
+        lqr = gains.worst_decay_rate(w[i], dt, kpL[i], kvL[i], 2)[0]
+        assert worst[i] >= lqr - 1e-9
+        assert gains.worst_decay_rate(w[i], dt, kp[i], kv[i], 2)[0] == pytest.approx(worst[i], rel=1e-12)
+        # The effort bound: |(kp / w, kv)| no larger than the LQR's (1e-9: rounding of the grid).
+        assert np.hypot(kp[i] / w[i], kv[i]) <= np.hypot(kpL[i] / w[i], kvL[i]) * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("rate,controlled", [(5000, 3), (10000, 4), (20000, 6)])
+def test_every_dampable_mode_below_nyquist_is_controlled(designs, rate, controlled):
+    d = designs[rate]
+    modes = d.meta["modes"]
+    roles = [m["role"] for m in modes]
+    assert roles == ["controlled"] * controlled + ["observed only"] * (6 - controlled)
+    assert [m["above_nyquist"] for m in modes] == [m["frequency_hz"] >= rate / 2 for m in modes]
+    assert not any(m["above_nyquist"] for m in modes[:controlled])
+    for m in modes[:controlled]:  # damped on time and with one or two late setpoints
+        assert min(m["decay_rate_per_s"], *m["late_decay_rates_per_s"]) > 0, m
+    st = d.meta["stability"]["design"]
+    assert st["stable"] and st["robust_to_late_setpoints"] and st["robust_to_two_late_setpoints"]
+
+
+def _loop(design, rig, x0_plant, xhat0, steps):
+    """The runtime controller's update on the exact stepper of the design model (no noise, no
+    clamp); plant modal energy per mode [(m/s)^2 per kg] after each step."""
+    truth = truthmod.build(rig, EmulatorConfig())
+    n = truth.n_modes
+    st = truthmod.Stepper(truth, design.dt, C=output_matrix(truth, rig.sensors))
+    st.set_state(x0_plant[:n], x0_plant[n:])
+    ctl = runtime.Controller(design, link=None)
+    ctl.x = xhat0.copy()
+    ctl._z[:design.n_states] = xhat0
+    E = np.empty((steps, n))
+    # The update after sample k commands the window of step k + 1: start where that is the first
+    # step of a cycle, as the cycle map does.
+    k0 = design.n_windows * design.interval_steps - 1
+    for k in range(k0, k0 + steps):
+        v = ctl.update(Sample(k & 0xFFFF, k * 200, tuple(st.outputs)))
+        st.set_inputs(ctl.v_held)
+        st.step()
+        ctl.v_held = list(v)
+        E[k - k0] = truth.omega**2 * st.q**2 + st.qd**2
+    return E
+
+
+@pytest.mark.parametrize("rate", [5000, 10000])
+def test_reported_decay_rates_match_a_simulated_free_decay(rig, designs, rate):
+    """For each controlled mode, the loop started on the real part of the eigenvector the report
+    took its rate from (an invariant plane of the loop), run through the runtime's update and the emulator's exact stepper: the
+    energy of that mode decays at twice the reported rate, and the mode holds most of it. The
+    tolerance: over 40 cycles the energy of a 2-D invariant subspace in a non-orthogonal basis
+    oscillates by at most its condition number, a log error we bound by fitting the slope by
+    least squares over every cycle (5 %). The plant is undamped, so all of the decay is the loop's."""
+    d = designs[rate]
+    truth = truthmod.build(rig, EmulatorConfig())
+    Ap, Bp, Cp = rd.plant_matrices(truth, d.dt, rig.sensors)
+    P = rd.cycle_map(Ap, Bp, Cp, d)
+    T = rd.cycle_seconds(d)
+    lam, V = np.linalg.eig(P)
+    rates = -np.log(np.abs(lam)) / T
+    n = truth.n_modes
+    steps_per_cycle = round(T / d.dt)
+    for m in d.meta["modes"]:
+        if m["role"] != "controlled":
+            continue
+        i = m["mode"] - 1
+        E = truth.omega[:, None] ** 2 * np.abs(V[:n]) ** 2 + np.abs(V[n:2 * n]) ** 2
+        cand = np.where(np.isclose(rates, m["decay_rate_per_s"], rtol=1e-9, atol=1e-9))[0]
+        assert len(cand), m
+        cand = cand[np.argsort(-E[i, cand])]
+        v = V[:, cand[0]]
+        v = (v / v[np.argmax(np.abs(v))]).real  # the real part spans the pair's invariant plane
+        cycles = max(40, int(np.ceil(3.0 / (m["decay_rate_per_s"] * T))))  # 3 e-folds at least
+        steps = cycles * steps_per_cycle
+        Es = _loop(d, rig, v[:2 * n], v[2 * n:2 * n + d.n_states], steps)
+        at = Es[steps_per_cycle - 1::steps_per_cycle]
+        t = T * np.arange(1, len(at) + 1)
+        slope = np.polyfit(t, np.log(at[:, i]), 1)[0]
+        assert -slope / 2 == pytest.approx(m["decay_rate_per_s"], rel=0.05), m
+        # The mode takes part in that motion (the rest is the forced response of the modes its
+        # window's command spills into).
+        assert at[0, i] / at[0].sum() > 0.05, (m, at[0])
+
+
+def test_observed_only_modes_are_untouched_on_the_design_model(rig, designs):
+    """Spillover into a mode the law never controls cannot move it on the design model: the
+    observer models it, the law has no gain on it, so the loop is block triangular. A mode 4 or
+    6 motion alone (observer knowing it) keeps its energy to 1e-9 and nothing else moves, through
+    the runtime's own arithmetic; the report gives those modes their open-loop rate (0)."""
+    d = designs[5000]
+    n = 6
+    for i in (3, 5):
+        x0 = np.zeros(2 * n)
+        x0[i] = 1e-6
+        xh = np.zeros(d.n_states)
+        xh[i] = 1e-6
+        E = _loop(d, rig, x0, xh, 3000)
+        assert np.allclose(E[:, i], E[0, i], rtol=1e-9)
+        assert np.delete(E, i, axis=1).max() < 1e-18 * E[0, i]
+        assert d.meta["modes"][i]["decay_rate_per_s"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_decay_rate_without_control_is_the_open_loop_rate(rig):
+    """The rate report on a damped plant with the law switched off (K = 0) is zeta w per mode."""
+    import dataclasses
+
+    d = rd.build(rig, 5000, check_truth=False)
+    off = dataclasses.replace(d, K=np.zeros_like(d.K))
+    truth = truthmod.build(rig, EmulatorConfig(damping=(0.01,)))
+    Ap, Bp, Cp = rd.plant_matrices(truth, d.dt, rig.sensors)
+    np.testing.assert_allclose(rd.mode_decay_rates(Ap, Bp, Cp, off, truth.omega), truth.zeta * truth.omega, rtol=1e-6)
+
+
+def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tmp_path):
+    """The mismatched plant of issue 16 (fine consistent mesh, damping, stiffness -10 %, mass
+    +5 %): the design only keeps modes whose loop on that plant decays, and every truth mode above
+    the Nyquist frequency keeps at least 40 % of its open-loop decay rate with control on, on time
+    and with one or two late setpoints (the stated spillover bound, reported by the design;
+    measured 0.83, 0.48 and 0.91 at 5, 10 and 20 kHz, the 10 kHz one on the 11 kHz mode with one
+    late setpoint). Modes dying by more than 1e-6 a cycle on their own are not resolved."""
+    p = tmp_path / "mis.toml"
+    p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text() + MISMATCH)
+    for rate in (5000, 10000, 20000):
+        d = rd.build(rigmod.load(p), rate)
+        t = d.meta["stability"]["truth"]
+        assert t["stable"], (rate, t)
+        assert t["above_nyquist_min_rate_ratio"] > 0.4, (rate, t)
+        rows = d.meta["truth_modes"]
+        assert len(rows) == t["modes"]
+        ctl = [r for r in rows if r["role"] == "controlled"]
+        assert all(r["decay_rate_per_s"] > r["open_loop_decay_rate_per_s"] for r in ctl), rate
