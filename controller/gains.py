@@ -78,15 +78,19 @@ def discrete_feedback_rows(omega: np.ndarray, R: float, dt: float) -> tuple[np.n
 # For L = 1 that is the Nyquist frequency itself; for L = 2 a quarter of the loop rate.
 
 
+def _mode_zoh(w: float, dt: float, zeta: float) -> tuple[np.ndarray, np.ndarray]:
+    from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+
+    return zoh(modal_state_matrix(np.array([w]), zeta), modal_input_matrix(np.array([[1.0]])), dt)
+
+
 def delay_loop_matrices(w: float, dt: float, kp: np.ndarray, kv: np.ndarray, late: int,
-                        zeta: float = 0.0) -> np.ndarray:
+                        zeta: float = 0.0, zoh_: tuple | None = None) -> np.ndarray:
     """Batched one-step maps (N, 3 + late, 3 + late) of one mode ``u'' + 2 zeta w u' + w^2 u = f``
     under ``f = -(kp u + kv u')`` on the state predicted one sample ahead (as the runtime does),
     when the plant holds the command ``late`` samples older than the prediction assumes. State
     ``[u, u', c_0 .. c_late]``, ``c_0`` the newest command, ``c_late`` the one the plant holds."""
-    from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
-
-    Ad, Bd = zoh(modal_state_matrix(np.array([w]), zeta), modal_input_matrix(np.array([[1.0]])), dt)
+    Ad, Bd = zoh_ if zoh_ is not None else _mode_zoh(w, dt, zeta)
     kp, kv = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kv, float))
     K = np.stack([kp, kv], axis=1)
     d = 3 + late
@@ -104,8 +108,9 @@ def worst_decay_rate(w: float, dt: float, kp, kv, late_samples: int, zeta: float
     """Slowest decay rate [1/s] over 0..``late_samples`` extra samples of delay of the loop of
     :func:`delay_loop_matrices` (negative: the mode grows for some delay), per gain pair."""
     out = None
+    z = _mode_zoh(w, dt, zeta)
     for late in range(late_samples + 1):
-        rho = np.abs(np.linalg.eigvals(delay_loop_matrices(w, dt, kp, kv, late, zeta))).max(axis=1)
+        rho = np.abs(np.linalg.eigvals(delay_loop_matrices(w, dt, kp, kv, late, zeta, z))).max(axis=1)
         r = -np.log(np.maximum(rho, 1e-300)) / dt
         out = r if out is None else np.minimum(out, r)
     return out
@@ -119,17 +124,17 @@ def robust_feedback_rows(omega: np.ndarray, R: float, dt: float, late_samples: i
     (so ``R`` still bounds the effort), and that worst rate [1/s].
 
     Search: gains ``g w (w sin(phi) u + cos(phi) u')`` (``phi = 0`` is pure velocity feedback)
-    over ``g`` from 1e-3 to 1 times the LQR's and every phase, then a finer grid around the best;
+    over ``g`` from 1e-3 to 1 times the LQR's and every phase, then finer grids around the best;
     the LQR gains themselves are a candidate, so the result is never worse than the LQR's worst."""
     w_all = np.asarray(omega, float)
     kpL, kvL = discrete_feedback_rows(w_all, R, dt)
     kp_out, kv_out, rate_out = np.empty_like(w_all), np.empty_like(w_all), np.empty_like(w_all)
     for i, w in enumerate(w_all):
         gL = np.hypot(kpL[i] / w, kvL[i]) / w
-        lg = np.linspace(-3.0, 0.0, 31)
-        ph = np.linspace(-np.pi, np.pi, 144, endpoint=False)
+        lg = np.linspace(-3.0, 0.0, 16)
+        ph = np.linspace(-np.pi, np.pi, 72, endpoint=False)
         best = (worst_decay_rate(w, dt, kpL[i], kvL[i], late_samples, zeta)[0], kpL[i], kvL[i])
-        for _ in range(3):  # coarse grid, then two finer ones around the best cell
+        for _ in range(4):  # a coarse grid (5 degrees), then three finer ones around the best cell
             G, P = np.meshgrid(gL * 10.0 ** lg, ph)
             kp, kv = G.ravel() * w * w * np.sin(P.ravel()), G.ravel() * w * np.cos(P.ravel())
             r = worst_decay_rate(w, dt, kp, kv, late_samples, zeta)
@@ -138,7 +143,7 @@ def robust_feedback_rows(omega: np.ndarray, R: float, dt: float, late_samples: i
                 best = (float(r[j]), float(kp[j]), float(kv[j]))
             g0, p0 = np.log10(G.ravel()[j] / gL), P.ravel()[j]
             dlg, dph = (lg[1] - lg[0]), (ph[1] - ph[0])
-            lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 11), -3.0, 0.0)
-            ph = np.linspace(p0 - dph, p0 + dph, 11)
+            lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 9), -3.0, 0.0)
+            ph = np.linspace(p0 - dph, p0 + dph, 9)
         rate_out[i], kp_out[i], kv_out[i] = best
     return kp_out, kv_out, rate_out
