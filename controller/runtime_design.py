@@ -15,6 +15,18 @@ Timing model, matching the amplifier/emulator: sample ``y_k`` is taken at ``t_k`
 held over ``[t_k, t_k+1]`` is the one commanded after ``y_k-1``. So after ``y_k`` the loop updates,
 predicts ``x_k+1`` with that voltage and commands ``v_k+1 = -K x_k+1`` for the next interval: the
 one-sample delay is compensated by prediction.
+
+Which modes the law controls (issue 16): with ``[observer] gains = "robust"`` (the default) each
+mode gets the gains, no larger than the sampled LQR's for the rig's ``R``, that decay it fastest in
+the worst of 0..``late_samples`` (default 2) setpoints arriving late (:func:`controller.gains.
+robust_feedback_rows`); the law time-shares every mode below the Nyquist frequency that such gains
+damp at an equivalent damping ratio of at least ``MIN_ROBUST_DAMPING``. No feedback can do that
+above ``f_s / (2 late_samples)`` (a quarter of the loop rate for two late samples), so that is
+the margin below Nyquist in practice: at 5 kHz modes 1-3 of the steel cantilever (978 Hz < 1250
+Hz), at 10 kHz 1-4, at 20 kHz all 6. The choice is checked on the whole loop (observer, windows,
+spillover, 0..late_samples late) and on the emulator's truth model when the rig has one; a mode
+that fails either check is dropped from the top. Every mode's decay rate, controlled or not, is in
+``meta["modes"]`` (and ``meta["truth_modes"]``): :func:`mode_report`.
 """
 from __future__ import annotations
 
