@@ -144,8 +144,8 @@ class EmulatorConfig:
 class ObserverConfig:
     """The ``[observer]`` table of the runtime controller's modal Kalman filter. ``modes``: modes
     the observer models (0 = every design mode when there are at most 20, else those below half
-    the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = those below an eighth of the loop
-    rate, at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
+    the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = chosen by the
+    gains: see below; at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
     [N/sqrt(kg) per sqrt(Hz)] on each mode. ``measurement_noise``: RMS sensor noise in the
     readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "robust"
     (default: per mode the gains, no larger than the sampled LQR's, that damp it fastest in the worst

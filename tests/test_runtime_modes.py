@@ -181,3 +181,22 @@ def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tm
         assert len(rows) == t["modes"]
         ctl = [r for r in rows if r["role"] == "controlled"]
         assert all(r["decay_rate_per_s"] > r["open_loop_decay_rate_per_s"] for r in ctl), rate
+
+
+def test_bad_late_samples_is_one_clear_line(tmp_path, cli):
+    p = tmp_path / "late.toml"
+    p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+                 + "\n[observer]\nlate_samples = 5\n")
+    proc = cli("design", str(p), "-o", str(tmp_path / "d.npz"))
+    assert proc.returncode == 2 and "observer.late_samples" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_design_json_lists_every_mode(tmp_path, cli):
+    import json
+
+    proc = cli("design", "steel-cantilever", "-o", str(tmp_path / "d.npz"), "--json", check=True)
+    out = json.loads(proc.stdout)
+    assert [m["mode"] for m in out["modes"]] == [1, 2, 3, 4, 5, 6]
+    for m in out["modes"]:
+        assert {"frequency_hz", "role", "decay_rate_per_s", "late_decay_rates_per_s", "open_loop_decay_rate_per_s"} <= set(m)
+    assert out["cycle_radius"] == out["stability"]["design"]["radius"]
