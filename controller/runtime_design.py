@@ -79,13 +79,15 @@ def kalman_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, Rn: np.ndarray) -> 
     return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
 
 
-def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0) -> np.ndarray:
+def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0, hold: bool = False) -> np.ndarray:
     """One loop step of plant (``Ap, Bp, Cp``) + observer + law of window ``w`` + delay, on the
     state ``[x_plant, x_hat_pred, v_newest, v_older...]`` (clamp inactive).
 
     ``late = 0`` is the nominal timing (the voltage commanded after sample k is held from sample
     k+1 on, as the observer assumes); ``late = 1`` models setpoints that always arrive one sample
-    late, so the plant holds the command before the one the observer thinks it holds."""
+    late, so the plant holds the command before the one the observer thinks it holds. ``hold``:
+    a missed cycle, no new command (the observer still takes the sample at the next cycle, with the
+    command last sent, as the runtime does with the samples that queued up)."""
     A, B, C, L, K = d.A, d.B, d.C, d.L, d.K[w]
     n, S, m = Ap.shape[0], A.shape[0], B.shape[1]
     N = n + S + m * (1 + late)
@@ -95,7 +97,10 @@ def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0) -> np.
     M = np.zeros((N, N))
     M[:n, :n], M[:n, applied:applied + m] = Ap, Bp
     M[n:n + S, :n], M[n:n + S, n:n + S], M[n:n + S, n + S:n + S + m] = ALC, AIL, B
-    M[n + S:n + S + m] = -K @ M[n:n + S]
+    if hold:
+        M[n + S:n + S + m, n + S:n + S + m] = np.eye(m)
+    else:
+        M[n + S:n + S + m] = -K @ M[n:n + S]
     for j in range(1, late + 1):  # the queue of commands not yet applied shifts by one
         M[n + S + m * j:n + S + m * (j + 1), n + S + m * (j - 1):n + S + m * j] = np.eye(m)
     return M
@@ -112,6 +117,23 @@ def cycle_map(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, l
     return P
 
 
+def cadence_map(Ap, Bp, Cp, d: RuntimeDesign, cadence: int, interval_steps: int | None = None
+                ) -> tuple[np.ndarray, float]:
+    """The loop when the controller runs only every ``cadence``-th cycle (it misses the others:
+    a loaded host), over the least common multiple of that and the time-sharing cycle; the map and
+    its duration [s]. A one-step interval then aliases: every command comes from the same window."""
+    import math
+
+    iv = d.interval_steps if interval_steps is None else interval_steps
+    W = d.n_windows
+    per = W * iv if W > 1 else 1
+    steps = per * cadence // math.gcd(per, cadence)
+    P = np.eye(closed_loop_step(Ap, Bp, Cp, d, 0).shape[0])
+    for k in range(steps):
+        P = closed_loop_step(Ap, Bp, Cp, d, (k // iv) % W if W > 1 else 0, hold=(k % cadence) != cadence - 1) @ P
+    return P, steps * d.dt
+
+
 def cycle_seconds(d: RuntimeDesign, interval_steps: int | None = None) -> float:
     """Duration [s] of the cycle of :func:`cycle_map`."""
     iv = d.interval_steps if interval_steps is None else interval_steps
@@ -124,7 +146,7 @@ def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None 
 
 
 def mode_decay_rates(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, interval_steps: int | None = None,
-                     late: int = 0) -> np.ndarray:
+                     late: int = 0, cadence: int = 1) -> np.ndarray:
     """Closed-loop decay rate [1/s] of each plant mode (``omega`` [rad/s], the modes of the modal
     plant ``Ap, Bp, Cp`` in order), controlled or not: ``-ln|lambda| / T_cycle`` of the slower of
     the two eigenvalues of the whole loop's cycle map that belong to the mode.
@@ -135,12 +157,16 @@ def mode_decay_rates(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, interval_s
     the one-to-one assignment of largest total share (scipy's linear_sum_assignment). A controlled
     mode's eigenvector also carries the forced response of undamped modes its window's command
     spills into, often with more energy than the mode itself: the assignment gives those modes
-    their own eigenvalues and the controlled mode its own."""
+    their own eigenvalues and the controlled mode its own. ``cadence > 1``: the loop of
+    :func:`cadence_map` (the controller runs every ``cadence``-th cycle)."""
     from scipy.optimize import linear_sum_assignment
 
-    P = cycle_map(Ap, Bp, Cp, d, interval_steps, late)
+    if cadence > 1:
+        P, T = cadence_map(Ap, Bp, Cp, d, cadence, interval_steps)
+    else:
+        P, T = cycle_map(Ap, Bp, Cp, d, interval_steps, late), cycle_seconds(d, interval_steps)
     lam, V = np.linalg.eig(P)
-    rates = -np.log(np.maximum(np.abs(lam), 1e-300)) / cycle_seconds(d, interval_steps)
+    rates = -np.log(np.maximum(np.abs(lam), 1e-300)) / T
     n, n_o, N = len(omega), d.n_states // 2, len(lam)
     w = np.asarray(omega, float)[:, None]
     w_o = 2 * np.pi * np.asarray(d.meta.get("frequencies_hz", []), float)[:n_o]
@@ -296,9 +322,11 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
 
         # Interval: among whole-step intervals whose loop on the whole design plant has no growing
-        # mode, the one whose controlled modes decay fastest in the worst of three timings: nominal,
-        # and every setpoint one or two samples late (a loaded host; switching near modal periods makes some
-        # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
+        # mode, the one whose controlled modes decay fastest in the worst of the timings: nominal,
+        # every setpoint 1..late_samples samples late, and the controller missing every other or two
+        # cycles in three (a loaded host; switching near modal periods makes some intervals fragile
+        # to that, and a one-step interval aliases with a missed-cycle cadence: every command then
+        # comes from one window). Modes the law never controls stay undamped in an undamped design
         # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
         ctl = _truncated(design_d, n_c)
         Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
@@ -315,7 +343,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
             for c in cands:
                 c = int(c)
                 ra = closed_loop_radius(Ap, Bp, Cp, d, c)
-                worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in range(late_max + 1))
+                worst = worst_controlled_rate(Ap, Bp, Cp, d, design_d.omega, n_c, late_max, c)
                 scan[c] = (ra, worst)
             # Prefer intervals where no mode of the whole plant grows in any of the timings.
             held = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL and v[1] > 0
@@ -375,12 +403,27 @@ MAX_FULL_OBSERVER = 20
 GROWTH_TOL = 1e-9
 
 
+#: Missed-cycle cadences the design must also decay under: the controller running every other
+#: cycle, or one in three (50 % and 67 % missed, seen on this shared host under load).
+MISSED_CADENCES = (2, 3)
+
+
+def worst_controlled_rate(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int,
+                          interval_steps: int | None = None) -> float:
+    """The slowest decay rate [1/s] of a controlled mode (the first ``n_c`` of the modal plant
+    with ``omega`` [rad/s]) over the timings: on time, 1..``late_max`` samples late, and the
+    controller running every ``MISSED_CADENCES``-th cycle."""
+    rates = [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, late=k)[:n_c] for k in range(late_max + 1)]
+    rates += [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, cadence=c)[:n_c] for c in MISSED_CADENCES]
+    return float(min(r.min() for r in rates))
+
+
 def _holds(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int) -> bool:
-    """Whether the design's loop decays on its controlled modes and grows on no mode of the whole
-    design plant (``omega`` [rad/s]), on time and with every setpoint 1..``late_max`` samples late."""
-    rates = [mode_decay_rates(Ap, Bp, Cp, d, omega, late=k) for k in range(late_max + 1)]
+    """Whether the design's loop decays on its controlled modes in every timing of
+    :func:`worst_controlled_rate` and grows on no mode of the whole design plant (``omega``
+    [rad/s]), on time and with every setpoint 1..``late_max`` samples late."""
     return all(closed_loop_radius(Ap, Bp, Cp, d, late=k) <= 1 + GROWTH_TOL for k in range(late_max + 1)) and \
-        all(np.all(r[:n_c] > 0) for r in rates)
+        worst_controlled_rate(Ap, Bp, Cp, d, omega, n_c, late_max) > 0
 
 
 def mode_report(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, zeta: np.ndarray, n_c: int, n_o: int,

@@ -72,7 +72,7 @@ def test_every_dampable_mode_below_nyquist_is_controlled(designs, rate, controll
     assert st["stable"] and st["robust_to_late_setpoints"] and st["robust_to_two_late_setpoints"]
 
 
-def _loop(design, rig, x0_plant, xhat0, steps):
+def _loop(design, rig, x0_plant, xhat0, steps, v0=None):
     """The runtime controller's update on the exact stepper of the design model (no noise, no
     clamp); plant modal energy per mode [(m/s)^2 per kg] after each step."""
     truth = truthmod.build(rig, EmulatorConfig())
@@ -82,6 +82,8 @@ def _loop(design, rig, x0_plant, xhat0, steps):
     ctl = runtime.Controller(design, link=None)
     ctl.x = xhat0.copy()
     ctl._z[:design.n_states] = xhat0
+    if v0 is not None:  # the command sent after the last sample, held over the next step
+        ctl.v_held = list(v0)
     E = np.empty((steps, n))
     # The update after sample k commands the window of step k + 1: start where that is the first
     # step of a cycle, as the cycle map does.
@@ -122,9 +124,9 @@ def test_reported_decay_rates_match_a_simulated_free_decay(rig, designs, rate):
         cand = cand[np.argsort(-E[i, cand])]
         v = V[:, cand[0]]
         v = (v / v[np.argmax(np.abs(v))]).real  # the real part spans the pair's invariant plane
-        cycles = max(40, int(np.ceil(3.0 / (m["decay_rate_per_s"] * T))))  # 3 e-folds at least
+        cycles = max(40, int(np.ceil(8.0 / (m["decay_rate_per_s"] * T))))  # 8 e-folds at least
         steps = cycles * steps_per_cycle
-        Es = _loop(d, rig, v[:2 * n], v[2 * n:2 * n + d.n_states], steps)
+        Es = _loop(d, rig, v[:2 * n], v[2 * n:2 * n + d.n_states], steps, v[2 * n + d.n_states:])
         at = Es[steps_per_cycle - 1::steps_per_cycle]
         t = T * np.arange(1, len(at) + 1)
         slope = np.polyfit(t, np.log(at[:, i]), 1)[0]
@@ -200,3 +202,46 @@ def test_design_json_lists_every_mode(tmp_path, cli):
     for m in out["modes"]:
         assert {"frequency_hz", "role", "decay_rate_per_s", "late_decay_rates_per_s", "open_loop_decay_rate_per_s"} <= set(m)
     assert out["cycle_radius"] == out["stability"]["design"]["radius"]
+
+
+def _every(design, rig, cadence, steps):
+    """The runtime's update on the exact stepper when the controller runs only every
+    ``cadence``-th cycle: the samples of the missed cycles are taken at the next one (the runtime's
+    pending list), one command is sent, the amplifier holds it. Energy of each mode per step."""
+    truth = truthmod.build(rig, EmulatorConfig())
+    st = truthmod.Stepper(truth, design.dt, C=output_matrix(truth, rig.sensors))
+    st.set_state(np.array([1e-6, 3e-7, 1e-7, 5e-8, 2e-8, 1e-8]), np.zeros(6))
+    ctl = runtime.Controller(design, link=None)
+    held, sent, pending, E = [0.0] * design.n_outputs, None, [], []
+    for k in range(steps):
+        if sent is not None:
+            held, sent = sent, None
+        pending.append(Sample(k & 0xFFFF, k * 200, tuple(st.outputs)))
+        if k % cadence == cadence - 1:
+            for s in pending:
+                v = ctl.update(s)
+            pending = []
+            sent = list(v)
+        st.set_inputs(held)
+        st.step()
+        if sent is not None:
+            ctl.v_held = list(sent)
+        E.append(truth.omega**2 * st.q**2 + st.qd**2)
+    return np.array(E)
+
+
+def test_design_decays_when_the_controller_misses_cycles(rig, designs):
+    """A loaded host makes the controller miss cycles (50-65 % seen on this machine). The design
+    checks every other and one in three cycles (MISSED_CADENCES) besides late setpoints; through
+    the runtime's own update and the exact stepper, the controlled modes' energy at 5 kHz falls by
+    100x in 0.6 s at each cadence (the slowest controlled mode, 7.8 /s on time, gives 1e-4 alone;
+    measured 7e-5, 2e-4, 3e-22). With a one-step interval (what the scan picked before the cadences
+    were checked) one cycle in three leaves every command to one window: no decay."""
+    d = designs[5000]
+    n = d.meta["control_modes"]
+    for cadence in (1, 2, 3):
+        E = _every(d, rig, cadence, 3000)
+        assert E[-1, :n].sum() < 1e-2 * E[0, :n].sum(), cadence
+    one_step = rd.build(rig, 5000, interval_steps=1)
+    E = _every(one_step, rig, 3, 3000)
+    assert E[-1, :n].sum() > 0.1 * E[0, :n].sum()
