@@ -21,9 +21,9 @@ mode gets the gains, no larger than the sampled LQR's for the rig's ``R``, that 
 the worst of 0..``late_samples`` (default 2) setpoints arriving late (:func:`controller.gains.
 robust_feedback_rows`); the law time-shares every mode below the Nyquist frequency that such gains
 damp at an equivalent damping ratio of at least ``MIN_ROBUST_DAMPING``. No feedback can do that
-above ``f_s / (2 late_samples)`` (a quarter of the loop rate for two late samples), so that is
-the margin below Nyquist in practice: at 5 kHz modes 1-3 of the steel cantilever (978 Hz < 1250
-Hz), at 10 kHz 1-4, at 20 kHz all 6. The choice is checked on the whole loop (observer, windows,
+above ``f_s / (2 late_samples)`` (a sixth of the loop rate for the default three late samples, a
+quarter for two), so that is the margin below Nyquist in practice: for the steel cantilever modes
+1-2 at 5 kHz (1-3 with ``late_samples = 2``), 1-4 at 10 kHz, 1-5 at 20 kHz. The choice is checked on the whole loop (observer, windows,
 spillover, 0..late_samples late) and on the emulator's truth model when the rig has one; a mode
 that fails either check is dropped from the top. Every mode's decay rate, controlled or not, is in
 ``meta["modes"]`` (and ``meta["truth_modes"]``): :func:`mode_report`.
@@ -238,7 +238,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     m = design.Bv.shape[1]
     n_all = design.n_modes
     R = rig.control.weighting
-    late_max = int(getattr(ob, "late_samples", 2))
+    late_max = int(getattr(ob, "late_samples", 3))
     zeta = rig.control.damping
     robust = None
     if ob.gains == "robust":
@@ -279,12 +279,13 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     design_d = replace(design, zeta=np.full(design.n_modes, zeta))
     Ap, Bp, Cp = plant_matrices(design_d, dt, rig.sensors)
 
-    def assemble(n_c: int) -> RuntimeDesign:
-        """Law, windows and interval for the first ``n_c`` modes."""
+    def assemble(n_c: int, lqr: bool = False) -> RuntimeDesign:
+        """Law, windows and interval for the first ``n_c`` modes (``lqr``: the sampled LQR gains
+        even when the robust ones were asked for: the fallback)."""
         # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
-        if robust is not None:
+        if robust is not None and not lqr:
             rows = (robust[0][:n_c], robust[1][:n_c])
-        elif ob.gains == "discrete":
+        elif ob.gains in ("discrete", "robust"):
             rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
         else:
             rows = gains.feedback_rows(design.omega[:n_c], R)
@@ -367,11 +368,24 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     truth = truthmod.build(rig) if check_truth and rig.emulator else None
     At, Bt, Ct = plant_matrices(truth, dt, rig.sensors) if truth is not None else (None, None, None)
     auto = robust is not None and not (ob.control_modes or rig.control.modes)
+    def holds(d: RuntimeDesign, n_c: int) -> bool:
+        return _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max) and (
+            truth is None or closed_loop_radius(At, Bt, Ct, d) <= 1 + GROWTH_TOL)
+
     while True:
         d = assemble(n_c)
-        if not auto or n_c <= max(m, 1) or (
-                _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max)
-                and (truth is None or closed_loop_radius(At, Bt, Ct, d) <= 1 + GROWTH_TOL)):
+        if not auto or holds(d, n_c):
+            break
+        if n_c <= max(m, 1):
+            # No robust design passes every check: never worse than before issue 16, the sampled
+            # LQR on the modes with eight samples a period (the old default), when its loop on the
+            # truth model decays where the robust one's does not.
+            n_l = min(default_control_modes(design.omega, rate, m), n_all)
+            d_l = assemble(n_l, lqr=True)
+            if truth is not None and closed_loop_radius(At, Bt, Ct, d) > 1 + GROWTH_TOL \
+                    and closed_loop_radius(At, Bt, Ct, d_l) <= 1 + GROWTH_TOL:
+                d, n_c = d_l, n_l
+                d.meta["gains"] = "discrete (fallback: no delay-robust choice passed the checks)"
             break
         n_c -= 1
     W = d.n_windows

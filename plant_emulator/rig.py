@@ -152,14 +152,16 @@ class ObserverConfig:
     of 0..``late_samples`` late setpoints; the law then controls every mode below the Nyquist
     frequency that such gains damp), "discrete" (LQR of the sampled modal model) or "continuous"
     (the paper's eqs. 22-23 as they are). ``late_samples``: setpoint delay beyond the predicted
-    sample the design must tolerate (0-3)."""
+    sample the design must tolerate (0-3; default 3: with 2, modes up to a quarter of the loop rate
+    qualify, and on a loaded host that 3-mode design at 5 kHz was driven to the clamp in demo runs
+    where the 3-sample one never was, docs/RUNTIME_MODES.md)."""
 
     modes: int = 0
     control_modes: int = 0
     process_noise: float = 1e-4
     measurement_noise: float = 0.0
     gains: str = "robust"
-    late_samples: int = 2
+    late_samples: int = 3
 
 
 @dataclass

@@ -119,11 +119,11 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     assert st["controlled_radius"] < 0.99
     # Controlling the third mode too (978 Hz, five samples a period at 5 kHz) with a weighting this
     # small asks, with the sampled LQR's gains, for gains the sampled loop cannot hold: the check
-    # refuses it. (The default delay-robust gains pick smaller ones that it holds: issue 16.)
+    # refuses it. (Delay-robust gains for two late samples pick smaller ones that it holds: issue 16.)
     p = tmp_path / "wild.toml"
     text = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
     wild = text.replace("weighting = 50.0", "weighting = 1e-3") + "\n[observer]\ncontrol_modes = 3\n"
-    p.write_text(wild)
+    p.write_text(wild + "late_samples = 2\n")
     assert rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]
     p.write_text(wild + 'gains = "discrete"\n')
     assert not rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]

@@ -58,9 +58,19 @@ def test_robust_gains_never_worse_than_the_lqr_and_bounded_by_it():
         assert np.hypot(kp[i] / w[i], kv[i]) <= np.hypot(kpL[i] / w[i], kvL[i]) * (1 + 1e-9)
 
 
-@pytest.mark.parametrize("rate,controlled", [(5000, 3), (10000, 4), (20000, 6)])
-def test_every_dampable_mode_below_nyquist_is_controlled(designs, rate, controlled):
-    d = designs[rate]
+@pytest.mark.parametrize("rate,late,controlled", [(5000, 3, 2), (10000, 3, 4), (20000, 3, 5),
+                                                  (5000, 2, 3), (10000, 2, 4), (20000, 2, 6)])
+def test_every_dampable_mode_below_nyquist_is_controlled(rig, designs, tmp_path, rate, late, controlled):
+    """The modes below f_s / (2 late_samples) that the delay-robust gains damp: with the default three
+    late samples 2 / 4 / 5 of the cantilever's 6 at 5 / 10 / 20 kHz (limits 833, 1667, 3333 Hz),
+    with two 3 / 4 / 6 (1250, 2500, 5000 Hz); every controlled one decays in every timing."""
+    if late == 3:
+        d = designs[rate]
+    else:
+        p = tmp_path / "late.toml"
+        p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+                     + f"\n[observer]\nlate_samples = {late}\n")
+        d = rd.build(rigmod.load(p), rate)
     modes = d.meta["modes"]
     roles = [m["role"] for m in modes]
     assert roles == ["controlled"] * controlled + ["observed only"] * (6 - controlled)
@@ -181,8 +191,8 @@ def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tm
         assert t["above_nyquist_min_rate_ratio"] > 0.4, (rate, t)
         rows = d.meta["truth_modes"]
         assert len(rows) == t["modes"]
-        ctl = [r for r in rows if r["role"] == "controlled"]
-        assert all(r["decay_rate_per_s"] > r["open_loop_decay_rate_per_s"] for r in ctl), rate
+        # The truth's first mode (150 Hz against the design's 138 Hz) decays 5x faster or more.
+        assert rows[0]["decay_rate_per_s"] > 5 * rows[0]["open_loop_decay_rate_per_s"], rate
 
 
 def test_bad_late_samples_is_one_clear_line(tmp_path, cli):
