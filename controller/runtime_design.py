@@ -15,6 +15,18 @@ Timing model, matching the amplifier/emulator: sample ``y_k`` is taken at ``t_k`
 held over ``[t_k, t_k+1]`` is the one commanded after ``y_k-1``. So after ``y_k`` the loop updates,
 predicts ``x_k+1`` with that voltage and commands ``v_k+1 = -K x_k+1`` for the next interval: the
 one-sample delay is compensated by prediction.
+
+Which modes the law controls (issue 16): with ``[observer] gains = "robust"`` (the default) each
+mode gets the gains, no larger than the sampled LQR's for the rig's ``R``, that decay it fastest in
+the worst of 0..``late_samples`` (default 2) setpoints arriving late (:func:`controller.gains.
+robust_feedback_rows`); the law time-shares every mode below the Nyquist frequency that such gains
+damp at an equivalent damping ratio of at least ``MIN_ROBUST_DAMPING``. No feedback can do that
+above ``f_s / (2 late_samples)`` (a sixth of the loop rate for the default three late samples, a
+quarter for two), so that is the margin below Nyquist in practice: for the steel cantilever modes
+1-2 at 5 kHz (1-3 with ``late_samples = 2``), 1-4 at 10 kHz, 1-5 at 20 kHz. The choice is checked on the whole loop (observer, windows,
+spillover, 0..late_samples late) and on the emulator's truth model when the rig has one; a mode
+that fails either check is dropped from the top. Every mode's decay rate, controlled or not, is in
+``meta["modes"]`` (and ``meta["truth_modes"]``): :func:`mode_report`.
 """
 from __future__ import annotations
 
@@ -67,13 +79,15 @@ def kalman_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, Rn: np.ndarray) -> 
     return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
 
 
-def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0) -> np.ndarray:
+def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0, hold: bool = False) -> np.ndarray:
     """One loop step of plant (``Ap, Bp, Cp``) + observer + law of window ``w`` + delay, on the
     state ``[x_plant, x_hat_pred, v_newest, v_older...]`` (clamp inactive).
 
     ``late = 0`` is the nominal timing (the voltage commanded after sample k is held from sample
     k+1 on, as the observer assumes); ``late = 1`` models setpoints that always arrive one sample
-    late, so the plant holds the command before the one the observer thinks it holds."""
+    late, so the plant holds the command before the one the observer thinks it holds. ``hold``:
+    a missed cycle, no new command (the observer still takes the sample at the next cycle, with the
+    command last sent, as the runtime does with the samples that queued up)."""
     A, B, C, L, K = d.A, d.B, d.C, d.L, d.K[w]
     n, S, m = Ap.shape[0], A.shape[0], B.shape[1]
     N = n + S + m * (1 + late)
@@ -83,20 +97,96 @@ def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0) -> np.
     M = np.zeros((N, N))
     M[:n, :n], M[:n, applied:applied + m] = Ap, Bp
     M[n:n + S, :n], M[n:n + S, n:n + S], M[n:n + S, n + S:n + S + m] = ALC, AIL, B
-    M[n + S:n + S + m] = -K @ M[n:n + S]
+    if hold:
+        M[n + S:n + S + m, n + S:n + S + m] = np.eye(m)
+    else:
+        M[n + S:n + S + m] = -K @ M[n:n + S]
     for j in range(1, late + 1):  # the queue of commands not yet applied shifts by one
         M[n + S + m * j:n + S + m * (j + 1), n + S + m * (j - 1):n + S + m * j] = np.eye(m)
     return M
 
 
-def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> float:
-    """Spectral radius of one full time-sharing cycle of the sampled closed loop."""
+def cycle_map(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> np.ndarray:
+    """The map of one full time-sharing cycle of the sampled closed loop (see
+    :func:`closed_loop_step`); one step when there is a single window."""
     iv = d.interval_steps if interval_steps is None else interval_steps
     maps = [closed_loop_step(Ap, Bp, Cp, d, w, late) for w in range(d.n_windows)]
     P = np.eye(maps[0].shape[0])
     for M in maps:
         P = np.linalg.matrix_power(M, iv if d.n_windows > 1 else 1) @ P
-    return float(np.max(np.abs(np.linalg.eigvals(P))))
+    return P
+
+
+def cadence_map(Ap, Bp, Cp, d: RuntimeDesign, cadence: int, interval_steps: int | None = None
+                ) -> tuple[np.ndarray, float]:
+    """The loop when the controller runs only every ``cadence``-th cycle (it misses the others:
+    a loaded host), over the least common multiple of that and the time-sharing cycle; the map and
+    its duration [s]. A one-step interval then aliases: every command comes from the same window."""
+    import math
+
+    iv = d.interval_steps if interval_steps is None else interval_steps
+    W = d.n_windows
+    per = W * iv if W > 1 else 1
+    steps = per * cadence // math.gcd(per, cadence)
+    P = np.eye(closed_loop_step(Ap, Bp, Cp, d, 0).shape[0])
+    for k in range(steps):
+        P = closed_loop_step(Ap, Bp, Cp, d, (k // iv) % W if W > 1 else 0, hold=(k % cadence) != cadence - 1) @ P
+    return P, steps * d.dt
+
+
+def cycle_seconds(d: RuntimeDesign, interval_steps: int | None = None) -> float:
+    """Duration [s] of the cycle of :func:`cycle_map`."""
+    iv = d.interval_steps if interval_steps is None else interval_steps
+    return (d.n_windows * iv if d.n_windows > 1 else 1) * d.dt
+
+
+def closed_loop_radius(Ap, Bp, Cp, d: RuntimeDesign, interval_steps: int | None = None, late: int = 0) -> float:
+    """Spectral radius of one full time-sharing cycle of the sampled closed loop."""
+    return float(np.max(np.abs(np.linalg.eigvals(cycle_map(Ap, Bp, Cp, d, interval_steps, late)))))
+
+
+def mode_decay_rates(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, interval_steps: int | None = None,
+                     late: int = 0, cadence: int = 1) -> np.ndarray:
+    """Closed-loop decay rate [1/s] of each plant mode (``omega`` [rad/s], the modes of the modal
+    plant ``Ap, Bp, Cp`` in order), controlled or not: ``-ln|lambda| / T_cycle`` of the slower of
+    the two eigenvalues of the whole loop's cycle map that belong to the mode.
+
+    Belonging: each eigenvector's modal energy ``w^2 |u|^2 + |u'|^2`` per plant mode, and that of
+    the estimation error (observer minus plant, on the modes both model), as shares of the whole;
+    each mode takes two eigenvalues, the observer ``2 n_o``, the queue of commands the rest, in
+    the one-to-one assignment of largest total share (scipy's linear_sum_assignment). A controlled
+    mode's eigenvector also carries the forced response of undamped modes its window's command
+    spills into, often with more energy than the mode itself: the assignment gives those modes
+    their own eigenvalues and the controlled mode its own. ``cadence > 1``: the loop of
+    :func:`cadence_map` (the controller runs every ``cadence``-th cycle)."""
+    from scipy.optimize import linear_sum_assignment
+
+    if cadence > 1:
+        P, T = cadence_map(Ap, Bp, Cp, d, cadence, interval_steps)
+    else:
+        P, T = cycle_map(Ap, Bp, Cp, d, interval_steps, late), cycle_seconds(d, interval_steps)
+    lam, V = np.linalg.eig(P)
+    rates = -np.log(np.maximum(np.abs(lam), 1e-300)) / T
+    n, n_o, N = len(omega), d.n_states // 2, len(lam)
+    w = np.asarray(omega, float)[:, None]
+    w_o = 2 * np.pi * np.asarray(d.meta.get("frequencies_hz", []), float)[:n_o]
+    w_o = w_o[:, None] if len(w_o) == n_o else np.ones((n_o, 1))
+    E = w**2 * np.abs(V[:n]) ** 2 + np.abs(V[n:2 * n]) ** 2  # (n, N)
+    e = V[2 * n:2 * n + 2 * n_o].copy()
+    k = min(n, n_o)
+    e[:k] -= V[:k]
+    e[n_o:n_o + k] -= V[n:n + k]
+    err = (w_o**2 * np.abs(e[:n_o]) ** 2 + np.abs(e[n_o:]) ** 2).sum(axis=0)  # (N,)
+    tot = np.maximum(E.sum(axis=0) + err, 1e-300)
+    score = np.zeros((N, N))
+    score[:, :2 * n] = np.repeat(E / tot, 2, axis=0).T  # columns 2i, 2i+1: mode i
+    score[:, 2 * n:2 * n + 2 * n_o] = (err / tot)[:, None]
+    rows, cols = linear_sum_assignment(score, maximize=True)
+    out = np.full(n, np.inf)
+    for r, c in zip(rows, cols):
+        if c < 2 * n:
+            out[c // 2] = min(out[c // 2], rates[r])
+    return out
 
 
 def plant_matrices(truth, dt: float, sensors) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,6 +206,24 @@ def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
     return max(n, m, 1)
 
 
+#: A mode below the Nyquist frequency is controlled (by default, ``gains = "robust"``) when its
+#: delay-robust gains damp it, in the worst of 0..late_samples late setpoints, at least at this
+#: equivalent damping ratio (rate / w). Near ``f_s / (2 L)`` the best worst case tends to 0: the
+#: threshold keeps modes whose damping would vanish under any model error out of the windows (each
+#: window costs the others a share of the time). 0.2 % is the damping of a bare steel beam.
+MIN_ROBUST_DAMPING = 0.002
+
+
+def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float, m: int) -> int:
+    """The leading modes below the Nyquist frequency ``rate / 2`` whose delay-robust worst decay
+    rate ``worst_rate`` [1/s] is at least ``MIN_ROBUST_DAMPING * omega`` (a prefix: the
+    time-sharing windows are consecutive modes); at least ``m``."""
+    w = np.asarray(omega, float)[:len(worst_rate)]
+    ok = (w / (2 * np.pi) < rate / 2) & (np.asarray(worst_rate) >= MIN_ROBUST_DAMPING * w)
+    n = int(np.argmin(ok)) if not ok.all() else len(ok)
+    return max(n, m, 1)
+
+
 def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
           interval_steps: int | None = None, skip_singular: bool = False) -> RuntimeDesign:
     """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``); with
@@ -131,7 +239,17 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     design = truthmod.build(rig, EmulatorConfig())  # the design model, in the rig's numbering
     m = design.Bv.shape[1]
     n_all = design.n_modes
-    n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
+    R = rig.control.weighting
+    late_max = int(getattr(ob, "late_samples", 3))
+    zeta = rig.control.damping
+    robust = None
+    if ob.gains == "robust":
+        # Delay-robust gains for every mode below the Nyquist frequency (and any asked for above).
+        n_r = max(int(np.sum(design.omega / (2 * np.pi) < rate / 2)), ob.control_modes, rig.control.modes, m)
+        robust = gains.robust_feedback_rows(design.omega[:min(n_r, n_all)], R, dt, late_max, zeta)
+        n_c = ob.control_modes or rig.control.modes or robust_control_modes(design.omega, robust[2], rate, m)
+    else:
+        n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
     n_c = min(n_c, n_all)
     # Observer: every design mode when there are few (then the design model has no observation
     # spillover at all, which is what makes the loop robust to a late setpoint), else those below
@@ -160,84 +278,134 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         rn = np.where(rn > 0, rn, (1e-6 * np.array([s.full_scale for s in rig.sensors])) ** 2)
     L = kalman_gain(A, C, Q, np.diag(rn))
 
-    # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
-    R = rig.control.weighting
-    rows = (gains.discrete_feedback_rows(design.omega[:n_c], R, dt) if ob.gains == "discrete"
-            else gains.feedback_rows(design.omega[:n_c], R))
-    Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
-    law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, skip_singular=skip_singular, rows=rows)
-    mpv = _mpv(rig)
-    W = len(law.windows)
-    K = np.zeros((W, m, 2 * n_o))
-    for i, win in enumerate(law.windows):
-        Kv = win.K / mpv[:, None]  # moments -> volts
-        K[i, :, :n_c] = Kv[:, :n_c]
-        K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
-    from plant_emulator.beam import build as build_beam
-
-    vlim = build_beam(rig.beam).voltage_limits.astype(float)
-    if rig.limits.voltage:
-        vlim = np.minimum(vlim, rig.limits.voltage)
-
-    meta = {
-        "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,
-        "weighting": R, "gains": ob.gains, "control_modes": n_c, "observer_modes": n_o,
-        "design_modes": n_all, "windows": [[k + 1 for k in w.modes] for w in law.windows],
-        "window_condition": [w.condition for w in law.windows],
-        "skipped_windows": [[k + 1 for k in w[0]] for w in law.skipped],
-        "frequencies_hz": (design.omega[:n_o] / (2 * np.pi)).tolist(),
-        "actuator_elements": [a.element for a in rig.beam.actuators],
-        "moment_per_volt": mpv.tolist(),
-        "sensor_kinds": [s.kind for s in rig.sensors],
-        "sensor_full_scale": [s.full_scale for s in rig.sensors],
-        "sensor_places": [s.element if s.kind == "strain" else s.node for s in rig.sensors],
-        "process_noise": q, "measurement_noise": rn.tolist(),
-        "node_id": rig.link.node_id, "loss_periods": rig.link.loss_periods,
-        "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
-                       "duration": rig.excitation.duration},
-    }
-    meta["amplifier"] = _amplifier(rig, rate)  # proto: what its handshake must say (DBC, checks)
-    d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
-
-    # Interval: among whole-step intervals whose loop on the whole design plant has no growing
-    # mode, the one whose controlled modes decay fastest in the worst of three timings: nominal,
-    # and every setpoint one or two samples late (a loaded host; switching near modal periods makes some
-    # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
-    # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
-    zeta = rig.control.damping
     design_d = replace(design, zeta=np.full(design.n_modes, zeta))
     Ap, Bp, Cp = plant_matrices(design_d, dt, rig.sensors)
+
+    def assemble(n_c: int, lqr: bool = False) -> RuntimeDesign:
+        """Law, windows and interval for the first ``n_c`` modes (``lqr``: the sampled LQR gains
+        even when the robust ones were asked for: the fallback)."""
+        # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
+        if robust is not None and not lqr:
+            rows = (robust[0][:n_c], robust[1][:n_c])
+        elif ob.gains in ("discrete", "robust"):
+            rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
+        else:
+            rows = gains.feedback_rows(design.omega[:n_c], R)
+        Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
+        law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, skip_singular=skip_singular, rows=rows)
+        mpv = _mpv(rig)
+        W = len(law.windows)
+        K = np.zeros((W, m, 2 * n_o))
+        for i, win in enumerate(law.windows):
+            Kv = win.K / mpv[:, None]  # moments -> volts
+            K[i, :, :n_c] = Kv[:, :n_c]
+            K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
+        from plant_emulator.beam import build as build_beam
+
+        vlim = build_beam(rig.beam).voltage_limits.astype(float)
+        if rig.limits.voltage:
+            vlim = np.minimum(vlim, rig.limits.voltage)
+
+        meta = {
+            "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,
+            "weighting": R, "gains": ob.gains, "late_samples": late_max, "control_modes": n_c, "observer_modes": n_o,
+            "design_modes": n_all, "windows": [[k + 1 for k in w.modes] for w in law.windows],
+            "window_condition": [w.condition for w in law.windows],
+            "skipped_windows": [[k + 1 for k in w[0]] for w in law.skipped],
+            "frequencies_hz": (design.omega[:n_o] / (2 * np.pi)).tolist(),
+            "actuator_elements": [a.element for a in rig.beam.actuators],
+            "moment_per_volt": mpv.tolist(),
+            "sensor_kinds": [s.kind for s in rig.sensors],
+            "sensor_full_scale": [s.full_scale for s in rig.sensors],
+            "sensor_places": [s.element if s.kind == "strain" else s.node for s in rig.sensors],
+            "process_noise": q, "measurement_noise": rn.tolist(),
+            "node_id": rig.link.node_id, "loss_periods": rig.link.loss_periods,
+            "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
+                           "duration": rig.excitation.duration},
+        }
+        meta["amplifier"] = _amplifier(rig, rate)  # what its handshake must say (DBC, checks)
+        d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
+
+        # Interval: among whole-step intervals whose loop on the whole design plant has no growing
+        # mode, the one whose controlled modes decay fastest in the worst of the timings: nominal,
+        # every setpoint 1..late_samples samples late, and the controller missing every other or two
+        # cycles in three (a loaded host; switching near modal periods makes some intervals fragile
+        # to that, and a one-step interval aliases with a missed-cycle cadence: every command then
+        # comes from one window). Modes the law never controls stay undamped in an undamped design
+        # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
+        ctl = _truncated(design_d, n_c)
+        Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
+        cycle = lambda c: c * W * dt  # noqa: E731
+        rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
+        if W == 1:
+            best = 1
+        elif interval_steps:
+            best = int(interval_steps)
+        else:
+            top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
+            cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
+            scan = {}
+            for c in cands:
+                c = int(c)
+                ra = closed_loop_radius(Ap, Bp, Cp, d, c)
+                worst = worst_controlled_rate(Ap, Bp, Cp, d, design_d.omega, n_c, late_max, c)
+                scan[c] = (ra, worst)
+            # Prefer intervals where no mode of the whole plant grows in any of the timings.
+            held = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL and v[1] > 0
+                    and all(closed_loop_radius(Ap, Bp, Cp, d, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1))]
+            ok = held or [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
+            best = max(ok, key=lambda c: scan[c][1])
+            d.meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
+                                       for c, v in scan.items()}
+        d.interval_steps = best
+        d.meta["interval_steps"] = best
+        d.meta["interval_s"] = best * dt
+        return d
+
+    # With the default mode choice, the single-mode robust prediction is checked on the whole loop
+    # (observer, time sharing, spillover): while some timing of 0..late_samples makes it grow, the
+    # highest controlled mode becomes observed only.
+    # When the rig also describes the plant it runs on ([emulator]: the emulator's truth model), the
+    # loop on that plant must not grow either: a mode whose model is too far from the plant's (the
+    # paper's 3-element lumped mesh puts mode 3 at 978 Hz where a fine mesh has 1.8 kHz) is then left
+    # observed only rather than driven with the wrong phase.
+    truth = truthmod.build(rig) if check_truth and rig.emulator else None
+    At, Bt, Ct = plant_matrices(truth, dt, rig.sensors) if truth is not None else (None, None, None)
+    auto = robust is not None and not (ob.control_modes or rig.control.modes)
+    def holds(d: RuntimeDesign, n_c: int) -> bool:
+        return _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max) and (
+            truth is None or closed_loop_radius(At, Bt, Ct, d) <= 1 + GROWTH_TOL)
+
+    while True:
+        d = assemble(n_c)
+        if not auto or holds(d, n_c):
+            break
+        if n_c <= max(m, 1):
+            # No robust design passes every check: never worse than before issue 16, the sampled
+            # LQR on the modes with eight samples a period (the old default), when its loop on the
+            # truth model decays where the robust one's does not.
+            n_l = min(default_control_modes(design.omega, rate, m), n_all)
+            d_l = assemble(n_l, lqr=True)
+            if truth is not None and closed_loop_radius(At, Bt, Ct, d) > 1 + GROWTH_TOL \
+                    and closed_loop_radius(At, Bt, Ct, d_l) <= 1 + GROWTH_TOL:
+                d, n_c = d_l, n_l
+                d.meta["gains"] = "discrete (fallback: no delay-robust choice passed the checks)"
+            break
+        n_c -= 1
+    W = d.n_windows
     ctl = _truncated(design_d, n_c)
     Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
     cycle = lambda c: c * W * dt  # noqa: E731
-    rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
-    if W == 1:
-        best = 1
-    elif interval_steps:
-        best = int(interval_steps)
-    else:
-        top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
-        cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
-        scan = {}
-        for c in cands:
-            c = int(c)
-            ra = closed_loop_radius(Ap, Bp, Cp, d, c)
-            worst = min(rate_of(closed_loop_radius(Ac, Bc, Cc, d, c, late), c) for late in (0, 1, 2))
-            scan[c] = (ra, worst)
-        ok = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
-        best = max(ok, key=lambda c: scan[c][1])
-        d.meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
-                                   for c, v in scan.items()}
-    d.interval_steps = best
-    d.meta["interval_steps"] = best
-    d.meta["interval_s"] = best * dt
+    best = d.interval_steps
     d.meta["stability"] = {"design": _stability(Ap, Bp, Cp, Ac, Bc, Cc, d, cycle(best))}
     d.meta["stability"]["design"]["assumed_damping"] = zeta
-    if check_truth and rig.emulator:
-        truth = truthmod.build(rig)
-        At, Bt, Ct = plant_matrices(truth, dt, rig.sensors)
+    d.meta["modes"] = mode_report(Ap, Bp, Cp, d, design_d.omega, design_d.zeta, n_c, n_o, late_max,
+                                  None if robust is None else robust[2])
+    if truth is not None:
         rt = closed_loop_radius(At, Bt, Ct, d)
         d.meta["stability"]["truth"] = {"radius": rt, "stable": bool(rt <= 1 + GROWTH_TOL), "modes": truth.n_modes}
+        d.meta["truth_modes"] = mode_report(At, Bt, Ct, d, truth.omega, truth.zeta, n_c, n_o, late_max)
+        d.meta["stability"]["truth"]["above_nyquist_min_rate_ratio"] = spillover_ratio(d.meta["truth_modes"])
     obs = np.linalg.eigvals(A @ (np.eye(2 * n_o) - L @ C))
     d.meta["observer_poles"] = {
         "discrete_abs": sorted(np.abs(obs).tolist()),
@@ -251,6 +419,70 @@ MAX_FULL_OBSERVER = 20
 
 #: A radius above 1 + this is a growing mode (the design model's uncontrolled modes sit at 1).
 GROWTH_TOL = 1e-9
+
+
+#: Missed-cycle cadences the design must also decay under: the controller running every other
+#: cycle, or one in three (50 % and 67 % missed, seen on this shared host under load).
+MISSED_CADENCES = (2, 3)
+
+
+def worst_controlled_rate(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int,
+                          interval_steps: int | None = None) -> float:
+    """The slowest decay rate [1/s] of a controlled mode (the first ``n_c`` of the modal plant
+    with ``omega`` [rad/s]) over the timings: on time, 1..``late_max`` samples late, and the
+    controller running every ``MISSED_CADENCES``-th cycle."""
+    rates = [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, late=k)[:n_c] for k in range(late_max + 1)]
+    rates += [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, cadence=c)[:n_c] for c in MISSED_CADENCES]
+    return float(min(r.min() for r in rates))
+
+
+def _holds(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int) -> bool:
+    """Whether the design's loop decays on its controlled modes in every timing of
+    :func:`worst_controlled_rate` and grows on no mode of the whole design plant (``omega``
+    [rad/s]), on time and with every setpoint 1..``late_max`` samples late."""
+    return all(closed_loop_radius(Ap, Bp, Cp, d, late=k) <= 1 + GROWTH_TOL for k in range(late_max + 1)) and \
+        worst_controlled_rate(Ap, Bp, Cp, d, omega, n_c, late_max) > 0
+
+
+def mode_report(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, zeta: np.ndarray, n_c: int, n_o: int,
+                late_max: int, robust_worst: np.ndarray | None = None) -> list[dict]:
+    """Every plant mode (design or truth model ``Ap, Bp, Cp`` with ``omega`` [rad/s] and ``zeta``):
+    frequency, samples a period, role (``controlled`` by the law, ``observed only`` by the Kalman
+    filter, or ``residual``: outside the design model's observer), open-loop decay rate
+    ``zeta w`` and closed-loop decay rate [1/s] with setpoints on time and 1..``late_max`` late."""
+    rate_hz = 1.0 / d.dt
+    T = cycle_seconds(d)
+    late = [mode_decay_rates(Ap, Bp, Cp, d, omega, late=k) for k in range(late_max + 1)]
+    out = []
+    for i, w in enumerate(np.asarray(omega, float)):
+        f = w / (2 * np.pi)
+        row = {"mode": i + 1, "frequency_hz": float(f), "samples_per_period": float(rate_hz / f),
+               "above_nyquist": bool(f >= rate_hz / 2),
+               "role": "controlled" if i < n_c else "observed only" if i < n_o else "residual",
+               "open_loop_decay_rate_per_s": float(zeta[i] * w), "decay_rate_per_s": float(late[0][i]),
+               "late_decay_rates_per_s": [float(r[i]) for r in late[1:]],
+               # A mode that loses more than 1e-6 of its amplitude per cycle on its own (the truth
+               # model's MHz modes) sits in the cycle map's cluster of eigenvalues near 0, where
+               # which eigenvalue is whose cannot be resolved in double precision.
+               "resolved": bool(zeta[i] * w * T < RESOLVED_DECAY)}
+        if robust_worst is not None and i < len(robust_worst):
+            row["robust_gain_worst_rate_per_s"] = float(robust_worst[i])
+        out.append(row)
+    return out
+
+
+#: Open-loop decay per cycle (``zeta w T``, in e-folds) above which a mode's rate is not resolved.
+RESOLVED_DECAY = float(np.log(1e6))
+
+
+def spillover_ratio(modes: list[dict]) -> float | None:
+    """The bound on control spillover into the modes above the Nyquist frequency: the smallest
+    ratio, over those modes and every timing, of the closed-loop decay rate to the open-loop one
+    (1: untouched; below 1: spillover takes some of their damping; negative: it drives them).
+    None when no such mode has damping to compare with."""
+    r = [min([x["decay_rate_per_s"], *x["late_decay_rates_per_s"]]) / x["open_loop_decay_rate_per_s"]
+         for x in modes if x["above_nyquist"] and x["open_loop_decay_rate_per_s"] > 0 and x["resolved"]]
+    return float(min(r)) if r else None
 
 
 def _truncated(truth, n: int):

@@ -159,17 +159,24 @@ class EmulatorConfig:
 class ObserverConfig:
     """The ``[observer]`` table of the runtime controller's modal Kalman filter. ``modes``: modes
     the observer models (0 = every design mode when there are at most 20, else those below half
-    the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = those below an eighth of the loop
-    rate, at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
+    the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = chosen by the
+    gains: see below; at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
     [N/sqrt(kg) per sqrt(Hz)] on each mode. ``measurement_noise``: RMS sensor noise in the
-    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "discrete"
-    (LQR of the sampled modal model, default) or "continuous" (the paper's eqs. 22-23 as they are)."""
+    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "robust"
+    (default: per mode the gains, no larger than the sampled LQR's, that damp it fastest in the worst
+    of 0..``late_samples`` late setpoints; the law then controls every mode below the Nyquist
+    frequency that such gains damp), "discrete" (LQR of the sampled modal model) or "continuous"
+    (the paper's eqs. 22-23 as they are). ``late_samples``: setpoint delay beyond the predicted
+    sample the design must tolerate (0-3; default 3: with 2, modes up to a quarter of the loop rate
+    qualify, and on a loaded host that 3-mode design at 5 kHz was driven to the clamp in demo runs
+    where the 3-sample one never was, docs/RUNTIME_MODES.md)."""
 
     modes: int = 0
     control_modes: int = 0
     process_noise: float = 1e-4
     measurement_noise: float = 0.0
-    gains: str = "discrete"
+    gains: str = "robust"
+    late_samples: int = 3
 
 
 @dataclass
@@ -540,7 +547,8 @@ def _observer_config(r: _Reader, t: dict) -> ObserverConfig:
         process_noise=r.value(t, "process_noise", p, float, d.process_noise, positive=True, lo=1e-12, hi=1e6),
         measurement_noise=r.value(t, "measurement_noise", p, float, d.measurement_noise, nonneg=True,
                                   lo=1e-15, hi=10.0, unit="(m/m or m)", zero_ok=True),
-        gains=r.value(t, "gains", p, str, d.gains, choices=("discrete", "continuous")),
+        gains=r.value(t, "gains", p, str, d.gains, choices=("robust", "discrete", "continuous")),
+        late_samples=r.value(t, "late_samples", p, int, d.late_samples, choices=(0, 1, 2, 3)),
     )
 
 
