@@ -153,8 +153,12 @@ def test_sensor_on_a_node_line_is_reported_by_design_and_simulate(tmp_path, cli)
     out = tmp_path / "cc.npz"
     r = cli("design", str(p), "-o", str(out))
     assert r.returncode == 2 and "singular" in r.stderr and "Traceback" not in r.stderr
-    r = cli("design", str(p), "-o", str(out), "--skip-singular", check=True)
-    assert "left out of the cycle" in r.stderr
+    r = cli("design", str(p), "-o", str(out), "--skip-singular", "--json", check=True)
+    meta = json.loads(r.stdout)
+    # Either the singular window is left out of the cycle (and said so), or the delay-robust mode
+    # choice (issue 16) settled on fewer modes whose windows are all regular.
+    assert ("left out of the cycle" in r.stderr and meta["skipped_windows"]) or (
+        not meta["skipped_windows"] and max(meta["window_condition"]) < 1e6), (meta["windows"], r.stderr)
     for k in (2, 4):
         assert f"estimate of mode {k} (error time constant" in r.stderr
     r = cli("simulate", str(out), "--json", check=True)
