@@ -1,0 +1,105 @@
+"""The FRF estimator against analytic responses: one mode, the exact sampled (ZOH) model with its
+one-sample delay, a pure delay, dropped segments, and Welch's H1 with random excitation."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from controller import frf as frfmod
+from controller.modal_model import ModalModel
+from controller.sweep_signals import MAX_CLAMP_FRACTION, Plan
+
+DT = 2e-4  # 5 kHz, the built-in rigs' loop rate
+
+
+def one_mode(f_hz=150.0, zeta=0.01, b=2.0, c=(1e-6, -3e-7)) -> ModalModel:
+    return ModalModel([2 * np.pi * f_hz], [zeta], [[b]], np.array(c).reshape(-1, 1))
+
+
+def simulate(model: ModalModel, u: np.ndarray) -> np.ndarray:
+    """The exact ZOH response (scipy's dlsim, an independent stepper): ``y_k = C x_k`` with ``u_k``
+    held over ``[t_k, t_k+1)``, so ``y`` lags ``u`` by one sample."""
+    A, B, C = model.discrete(DT)
+    _, y, _ = signal.dlsim(signal.StateSpace(A, B, C, np.zeros((C.shape[0], B.shape[1])), dt=DT), u)
+    return y
+
+
+@pytest.mark.parametrize("kind", ["multisine", "chirp"])
+def test_periodic_h1_is_the_exact_sampled_response(kind):
+    """Periodic excitation, whole periods, rectangular window: H1 equals C (zI - A)^-1 B on every
+    excited line (magnitude and phase) to round-off once the transient has decayed. The transient
+    decays as exp(-zeta w t): with zeta 0.02 at 150 Hz over the 2 discarded periods (0.4 s) it is
+    down by exp(-7.5) ~ 5e-4, so 1e-3 relative is the tolerance."""
+    m = one_mode(zeta=0.02)
+    plan = Plan(kind, DT, 1000, (20.0, 1000.0), 100.0, 200, 2, 3)
+    v = plan.voltages()
+    assert np.max(np.abs(v)) == pytest.approx(100.0)
+    y = simulate(m, v)
+    est = frfmod.estimate(plan, v, y, np.ones(len(v), bool))
+    ref = m.frf(est.f, DT)
+    err = np.abs(est.H - ref) / np.max(np.abs(ref))
+    assert np.max(err) < 1e-3, np.max(err)
+    # Against the continuous response the sampled one lags by the hold's half sample, -180 f dt
+    # degrees (-36 deg at 1 kHz; exact to O((w dt)^2) away from the resonance): the phase is the
+    # sampled system's, not the continuous one's.
+    hi = est.f > 600
+    cont = m.frf(est.f[hi])
+    lag = np.degrees(np.angle(est.H[hi, 0, 0] / cont[:, 0, 0]))
+    np.testing.assert_allclose(lag, -180 * est.f[hi] * DT, atol=1.5)
+    assert np.nanmin(est.coherence) > 0.999
+    assert est.segments == [3] and est.dropped == [0]
+
+
+def test_pure_delay_phase():
+    """y_k = u_k-1 (a one-sample delay) has H = exp(-j w dt): unit magnitude, phase -360 f dt degrees."""
+    plan = Plan("multisine", DT, 500, (10.0, 2400.0), 1.0, 0, 1, 2)  # one period settles the delay line
+    v = plan.voltages()
+    y = np.vstack([[0.0], v[:-1]])
+    est = frfmod.estimate(plan, v, y, np.ones(len(v), bool))
+    np.testing.assert_allclose(np.abs(est.H[:, 0, 0]), 1.0, atol=1e-9)
+    np.testing.assert_allclose(est.H[:, 0, 0], np.exp(-2j * np.pi * est.f * DT), atol=1e-9)
+
+
+def test_missed_samples_drop_their_period_and_change_nothing_else():
+    m = one_mode(zeta=0.05)
+    plan = Plan("multisine", DT, 1000, (20.0, 1000.0), 10.0, 100, 1, 4)
+    v = plan.voltages()
+    y = simulate(m, v)
+    ok = np.ones(len(v), bool)
+    first = plan.blocks[0][0]
+    ok[first + 1500] = False  # in the second analysed period
+    y_bad = y.copy()
+    y_bad[first + 1500] = np.nan  # a lost sample is NaN in the record, and must not reach H
+    est = frfmod.estimate(plan, v, y_bad, ok)
+    assert est.segments == [3] and est.dropped == [1]
+    assert np.all(np.isfinite(est.H))
+    np.testing.assert_allclose(est.H, m.frf(est.f, DT), rtol=2e-3, atol=1e-3 * np.abs(m.frf(est.f, DT)).max())
+
+
+def test_welch_h1_with_random_excitation():
+    """Random excitation, Hann window, 50 % overlap: leakage biases H1 near a resonance by about
+    the window's spread over the half-power band, a bias that falls with the line spacing: on a
+    mode with zeta 0.05 (half-power band 15 Hz) it measured 12 % of the peak with 5 Hz lines, 4 %
+    with 2.5 Hz, 2.4 % with 1.25 Hz lines (used here, 12 lines in the half-power band). Noise-free,
+    the coherence of a linear system is 1 up to that leakage."""
+    m = one_mode(zeta=0.05)
+    plan = Plan("random", DT, 4000, (20.0, 1000.0), 50.0, 200, 1, 15, seed=3)
+    v = plan.voltages()
+    y = simulate(m, v)
+    est = frfmod.estimate(plan, v, y, np.ones(len(v), bool))
+    ref = m.frf(est.f, DT)
+    inner = (est.f > 40) & (est.f < 900)
+    err = np.abs(est.H - ref)[inner] / np.max(np.abs(ref))
+    assert np.max(err) < 0.035, np.max(err)
+    assert np.min(est.coherence[inner]) > 0.95
+
+
+def test_plan_never_exceeds_its_level_and_ramps():
+    for kind in ("multisine", "chirp", "random"):
+        plan = Plan(kind, DT, 800, (50.0, 900.0), 42.0, 300, 1, 2, m=2)
+        v = plan.voltages()
+        assert np.max(np.abs(v)) <= 42.0 + 1e-12
+        assert v[0].tolist() == [0.0, 0.0] and np.all(np.abs(v[-1]) < 1e-3 * 42)
+        assert np.max(np.abs(v[:20])) < 0.02 * 42  # ramped in (raised cosine over 300 samples)
+    assert 0 < MAX_CLAMP_FRACTION <= 0.5
