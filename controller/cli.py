@@ -19,6 +19,8 @@ COMMANDS: list[tuple[str, str]] = [
     ("simulate", "controller.commands.simulate"),
     ("place", "controller.commands.place"),
     ("study", "controller.commands.study"),
+    ("sweep", "controller.commands.sweep"),
+    ("identify", "controller.commands.identify"),
     ("design", "controller.commands.design"),
     ("control", "controller.commands.control"),
     ("demo", "controller.commands.demo"),

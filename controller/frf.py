@@ -6,8 +6,10 @@
 - random excitation: Welch segments with a Hann window and 50 % overlap; with several actuators
   driven at once by independent noise, ``H1 = S_yu S_uu^-1`` per line (MIMO H1).
 
-A segment that holds a missed sample (``ok`` False: a lost sample or a setpoint that was not sent)
-is dropped, never interpolated. Coherence is the ordinary coherence ``|S_yu|^2 / (S_uu S_yy)`` of each
+Missed samples (``ok`` False) are never interpolated into H: periodic excitation averages each
+position of the period over the periods in which it was measured (synchronous averaging, which a
+host that skips steps needs: no long segment is ever complete there); Welch drops a segment with
+a missed sample. Coherence is the ordinary coherence ``|S_yu|^2 / (S_uu S_yy)`` of each
 (sensor, actuator) pair (for MIMO random, the multiple coherence of each sensor).
 
 Conventions (python-control / scipy.signal): ``H[f, i, j]`` is the response of sensor ``i`` to
@@ -26,7 +28,9 @@ from .sweep_signals import excited_lines
 @dataclass
 class FRF:
     """``f`` (nf,) [Hz]; ``H`` (nf, p, m) reading per volt; ``coherence`` (nf, p, m); ``segments``
-    used per actuator; ``dropped`` segments (missed samples)."""
+    used per actuator; ``dropped``: for random excitation the segments dropped (missed samples),
+    for periodic excitation the positions of the period never measured (filled, see
+    :func:`periodic_h1`)."""
 
     f: np.ndarray
     H: np.ndarray
@@ -37,32 +41,41 @@ class FRF:
 
 def periodic_h1(u: np.ndarray, y: np.ndarray, ok: np.ndarray, period: int, dt: float,
                 band: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-    """SISO-input H1 over whole periods of one actuator's block: ``u`` (N,), ``y`` (N, p), ``ok``
-    (N,). Returns ``(f, H (nf, p), coherence (nf, p), used, dropped)``."""
-    n_per = len(u) // period
+    """H1 of a periodic excitation over whole periods of one actuator's block: ``u`` (N,) the
+    planned (periodic) voltage, ``y`` (N, p), ``ok`` (N,) whether ``y`` was measured.
+
+    Synchronous averaging: each position of the period is averaged over the periods in which it
+    was measured (a missed sample is left out of its position's mean, not filled), then one DFT
+    gives ``Y_k``, and ``H1 = Y_k / U_k``. A position measured in no period at all is filled from
+    its neighbours and counted (returned as ``holes``; 0 unless the link lost the same position
+    in every period). Coherence per line is ``|sum_p Y_p|^2 / (P sum_p |Y_p|^2)`` of the per-period
+    spectra, where a missed sample takes its position's mean (the coherence alone sees that fill:
+    it under-reports the noise of the few missed samples, never the response).
+    Returns ``(f, H (nf, p), coherence (nf, p), periods, holes)``."""
+    P = len(u) // period
     k = excited_lines(period, dt, band)
-    Suu = np.zeros(len(k))
-    Syu = np.zeros((len(k), y.shape[1]), complex)
-    Syy = np.zeros((len(k), y.shape[1]))
-    used = dropped = 0
-    for i in range(n_per):
-        sl = slice(i * period, (i + 1) * period)
-        if not np.all(ok[sl]):
-            dropped += 1
-            continue
-        U = np.fft.rfft(u[sl])[k]
-        Y = np.fft.rfft(y[sl], axis=0)[k]
-        Suu += np.abs(U) ** 2
-        Syu += Y * np.conj(U)[:, None]
-        Syy += np.abs(Y) ** 2
-        used += 1
-    if used == 0:
-        raise ValueError("every period of the sweep holds a missed sample: nothing to estimate from")
-    H = Syu / Suu[:, None]
-    coh = np.abs(Syu) ** 2 / np.maximum(Suu[:, None] * Syy, 1e-300)
-    if used == 1:
-        coh[:] = np.nan  # one segment: coherence is 1 by construction, it says nothing
-    return k / (period * dt), H, coh, used, dropped
+    yp = y[: P * period].reshape(P, period, -1)
+    okp = ok[: P * period].reshape(P, period)
+    cnt = okp.sum(axis=0)
+    ysum = np.where(okp[:, :, None], np.nan_to_num(yp), 0.0).sum(axis=0)
+    mean = ysum / np.maximum(cnt, 1)[:, None]
+    holes = np.flatnonzero(cnt == 0)
+    if holes.size:
+        if holes.size > period // 2:
+            raise ValueError(f"{holes.size} of {period} positions of the period were never measured: "
+                             "the link lost too many samples (lengthen --duration for more periods)")
+        good = np.flatnonzero(cnt > 0)
+        for i in range(mean.shape[1]):
+            mean[holes, i] = np.interp(holes, good, mean[good, i], period=period)
+    U = np.fft.rfft(u[:period])[k]
+    Y = np.fft.rfft(mean, axis=0)[k]
+    H = Y / U[:, None]
+    filled = np.where(okp[:, :, None], np.nan_to_num(yp), mean[None])
+    Yp = np.fft.rfft(filled, axis=1)[:, k]  # (P, nf, p)
+    coh = np.abs(Yp.sum(axis=0)) ** 2 / np.maximum(P * np.sum(np.abs(Yp) ** 2, axis=0), 1e-300)
+    if P == 1:
+        coh[:] = np.nan  # one period: coherence is 1 by construction, it says nothing
+    return k / (period * dt), H, coh, P, int(holes.size)
 
 
 def welch_h1(u: np.ndarray, y: np.ndarray, ok: np.ndarray, nperseg: int, dt: float,
@@ -120,3 +133,39 @@ def estimate(plan, u: np.ndarray, y: np.ndarray, ok: np.ndarray) -> FRF:
         segs.append(used)
         drops.append(dropped)
     return FRF(f, np.stack(cols, axis=2), np.stack(cohs, axis=2), segs, drops)
+
+
+def output_psd(y: np.ndarray, ok: np.ndarray, nperseg: int, dt: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """One-sided PSD (nf, p) [unit^2/Hz] of the readings by Welch (Hann, 50 % overlap), segments
+    with a missed sample dropped. Returns ``(f, S, segments used)``."""
+    from scipy.signal import get_window
+
+    w = get_window("hann", nperseg)
+    scale = 2.0 * dt / np.sum(w**2)
+    S = np.zeros((nperseg // 2 + 1, y.shape[1]))
+    used = 0
+    for s0 in range(0, len(y) - nperseg + 1, nperseg // 2):
+        sl = slice(s0, s0 + nperseg)
+        if not np.all(ok[sl]):
+            continue
+        Y = np.fft.rfft((y[sl] - y[sl].mean(axis=0)) * w[:, None], axis=0)
+        S += scale * np.abs(Y) ** 2
+        used += 1
+    if used == 0:
+        raise ValueError("no segment without a missed sample")
+    S /= used
+    S[0] /= 2
+    return np.fft.rfftfreq(nperseg, dt), S, used
+
+
+def random_force_psd(f: np.ndarray, amplitude: float, cutoff: float, dt: float) -> np.ndarray:
+    """One-sided PSD [N^2/Hz] of the emulator's RANDOM force (RMS ``amplitude`` [N], 4th-order
+    Butterworth below ``cutoff`` [Hz], generated at ``dt``): white noise of variance ``gain^2``
+    through the filter, ``2 dt gain^2 |H_b(exp(j w dt))|^2`` (plant_emulator.excitation.Random)."""
+    from scipy.signal import sosfreqz
+
+    from plant_emulator.excitation import Random
+
+    src = Random(1, amplitude, 0.0, 1.0, cutoff, dt)
+    _, h = sosfreqz(np.array(src._sos), worN=np.asarray(f, float), fs=1.0 / dt)
+    return 2.0 * dt * src._gain**2 * np.abs(h) ** 2

@@ -29,6 +29,7 @@ from plant_emulator.rig import EmulatorConfig, Rig
 from plant_emulator.sensors import output_matrix
 
 from . import gains, laws
+from .modal_model import ModalModel, fe_model
 from .design_file import DesignFileError, RuntimeDesign  # noqa: F401 (re-exported: the file format lives there)
 
 # ---------------------------------------------------------------------- building
@@ -116,9 +117,12 @@ def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
     return max(n, m, 1)
 
 
-def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
-          interval_steps: int | None = None) -> RuntimeDesign:
-    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``)."""
+def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
+          interval_steps: int | None = None, model: ModalModel | None = None) -> RuntimeDesign:
+    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``) from ``model``
+    (a :class:`~controller.modal_model.ModalModel`: identified by ``piezohil identify``; default
+    the rig's FE model). The rig's ``[emulator]`` table (the truth a bench would not give) is read
+    only with ``check_truth``."""
     rate = float(rate or rig.control.rate)
     dt = 1.0 / rate
     if not rig.beam.actuators:
@@ -126,7 +130,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     if not rig.sensors:
         raise laws.DesignError("the rig has no sensors: the observer needs at least one [[sensor]]")
     ob = rig.observer_config
-    design = truthmod.build(rig, EmulatorConfig())  # the design model, in the rig's numbering
+    # --- the design model (commissioning, issue 11): one ModalModel type, FE or identified.
+    design = _design_model(rig, model)
     m = design.Bv.shape[1]
     n_all = design.n_modes
     n_c = ob.control_modes or rig.control.modes or default_control_modes(design.omega, rate, m)
@@ -142,7 +147,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     omega_o = design.omega[:n_o]
     Bv = design.Bv[:n_o]
     A, B = _modal_dss(omega_o, Bv, dt)
-    Cu = output_matrix(design, rig.sensors)[:, :n_o]
+    Cu = design.C[:, :n_o]
     C = np.hstack([Cu, np.zeros_like(Cu)])
 
     # Kalman: white modal-force disturbance of intensity q on every mode, sampled; sensor noise.
@@ -201,10 +206,10 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     # intervals fragile to that). Modes the law never controls stay undamped in an undamped design
     # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
     zeta = rig.control.damping
-    design_d = replace(design, zeta=np.full(design.n_modes, zeta))
-    Ap, Bp, Cp = plant_matrices(design_d, dt, rig.sensors)
-    ctl = _truncated(design_d, n_c)
-    Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
+    design_d = design.with_damping(zeta) if design.source.get("kind") == "fe" else design
+    Ap, Bp, Cp = model_matrices(design_d, dt)
+    ctl = design_d.truncated(n_c)
+    Ac, Bc, Cc = model_matrices(ctl, dt)
     cycle = lambda c: c * W * dt  # noqa: E731
     rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
     if W == 1:
@@ -228,7 +233,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     d.meta["interval_steps"] = best
     d.meta["interval_s"] = best * dt
     d.meta["stability"] = {"design": _stability(Ap, Bp, Cp, Ac, Bc, Cc, d, cycle(best))}
-    d.meta["stability"]["design"]["assumed_damping"] = zeta
+    d.meta["stability"]["design"]["assumed_damping"] = zeta if design.source.get("kind") == "fe" else design.zeta.tolist()
+    d.meta["model_source"] = design.source  # where the design model came from (FE or an identification)
     if check_truth and rig.emulator:
         truth = truthmod.build(rig)
         At, Bt, Ct = plant_matrices(truth, dt, rig.sensors)
@@ -240,6 +246,23 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         "continuous": [[float(z.real), float(z.imag)] for z in np.log(obs.astype(complex)) / dt],
     }
     return d
+
+
+def _design_model(rig: Rig, model: ModalModel | None) -> ModalModel:
+    """``model`` checked against the rig's actuators and sensors, or the rig's FE model."""
+    if model is None:
+        return fe_model(rig)
+    m, p = len(rig.beam.actuators), len(rig.sensors)
+    if model.Bv.shape[1] != m or model.C.shape[0] != p:
+        raise laws.DesignError(f"the model has {model.Bv.shape[1]} actuator(s) and {model.C.shape[0]} sensor(s), "
+                               f"the rig {m} and {p}")
+    return model
+
+
+def model_matrices(model: ModalModel, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discrete ``(Ap, Bp, Cp)`` of a modal model at ``dt`` (exact ZOH, its own damping)."""
+    Ap, Bp = _modal_dss(model.omega, model.Bv, dt, model.zeta)
+    return Ap, Bp, np.hstack([model.C, np.zeros_like(model.C)])
 
 
 #: Up to this many design modes the observer models them all by default.

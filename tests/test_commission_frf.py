@@ -61,20 +61,32 @@ def test_pure_delay_phase():
     np.testing.assert_allclose(est.H[:, 0, 0], np.exp(-2j * np.pi * est.f * DT), atol=1e-9)
 
 
-def test_missed_samples_drop_their_period_and_change_nothing_else():
+def test_missed_samples_are_left_out_not_filled():
+    """30 % of the samples lost at random (a loaded host): each position of the period is averaged
+    over the periods that measured it, so H stays exact; a position lost in every period is a
+    hole, counted. Corrupting the lost samples' values changes nothing (they are never read)."""
     m = one_mode(zeta=0.05)
-    plan = Plan("multisine", DT, 1000, (20.0, 1000.0), 10.0, 100, 1, 4)
+    plan = Plan("multisine", DT, 1000, (20.0, 1000.0), 10.0, 100, 1, 6)
     v = plan.voltages()
     y = simulate(m, v)
-    ok = np.ones(len(v), bool)
+    rng = np.random.default_rng(1)
+    ok = rng.random(len(v)) > 0.3
     first = plan.blocks[0][0]
-    ok[first + 1500] = False  # in the second analysed period
+    for p in range(6):
+        ok[first + p * 1000 + 123] = False  # one position lost in every period
     y_bad = y.copy()
-    y_bad[first + 1500] = np.nan  # a lost sample is NaN in the record, and must not reach H
+    y_bad[~ok] = np.nan
     est = frfmod.estimate(plan, v, y_bad, ok)
-    assert est.segments == [3] and est.dropped == [1]
-    assert np.all(np.isfinite(est.H))
-    np.testing.assert_allclose(est.H, m.frf(est.f, DT), rtol=2e-3, atol=1e-3 * np.abs(m.frf(est.f, DT)).max())
+    assert est.segments == [6] and est.dropped[0] >= 1
+    y_bad[~ok] = 1e3
+    est2 = frfmod.estimate(plan, v, y_bad, ok)
+    np.testing.assert_array_equal(est.H, est2.H)
+    ref = m.frf(est.f, DT)
+    # The one filled hole (of 1000 positions) is the only error: below 1e-3 of the peak.
+    assert np.max(np.abs(est.H - ref)) < 1e-3 * np.abs(ref).max()
+    est_all = frfmod.estimate(plan, v, y, np.ones(len(v), bool))
+    assert est_all.dropped == [0]
+    np.testing.assert_allclose(est_all.H, ref, atol=1e-9 * np.abs(ref).max())
 
 
 def test_welch_h1_with_random_excitation():

@@ -28,6 +28,9 @@ def register(sub) -> None:
                    help="ask the emulator for an impulse of N newtons at the rig's excitation node on start")
     p.add_argument("--no-control", action="store_true", help="arm and estimate but command 0 V")
     p.add_argument("--force", action="store_true", help="arm even when the stability check fails")
+    p.add_argument("--model", default=None, metavar="MODEL.npz",
+                   help="the identified model of the plant (`piezohil identify`): refuse a design whose "
+                        "robust range (see `piezohil design`) excludes it")
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     p.add_argument("--spin-us", type=float, default=60.0, metavar="US",
@@ -64,6 +67,25 @@ def stability_problem(d) -> str | None:
     return None
 
 
+def robust_range_problem(d, model_path: str | None) -> str | None:
+    """Commissioning (issue 11): the plant's identified model outside the design's robust range."""
+    if not model_path:
+        return None
+    from controller import robustness
+    from controller.cli import UsageError
+    from controller.modal_model import ModalModel, ModelFileError
+
+    try:
+        mm = ModalModel.load(model_path)
+    except ModelFileError as exc:
+        raise UsageError(str(exc)) from None
+    rob = d.meta.get("robustness")
+    if not isinstance(rob, dict):
+        return "the design has no robustness report (make it with this piezohil's `design`) to check --model against"
+    why = robustness.check_against(rob, d.meta, robustness.design_plant(d), mm)
+    return f"the plant's model {model_path} is outside the design's stable range: {why}" if why else None
+
+
 def run(args) -> int:
     from controller import runtime
     from controller.cli import UsageError
@@ -75,7 +97,7 @@ def run(args) -> int:
         d = load_design(args.rig, args.rate)
     except DesignFileError as exc:
         raise UsageError(str(exc)) from None
-    problem = stability_problem(d)
+    problem = stability_problem(d) or robust_range_problem(d, args.model)
     if problem and not args.force:
         raise UsageError(f"refusing to arm: {problem}; change R, the modes or the rate, or pass --force")
     if args.duration <= 0:

@@ -10,12 +10,20 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="design file to write (.npz)")
     p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default [control] rate)")
     p.add_argument("--json", action="store_true", help="print the design's summary as JSON")
+    # Commissioning (issue 11): design from a measured model; read the emulator's truth only on request.
+    p.add_argument("--model", default=None, metavar="MODEL.npz",
+                   help="design from this modal model (from `piezohil identify`) instead of the FE model")
+    p.add_argument("--check-truth", action="store_true",
+                   help="also check the loop on the rig's [emulator] truth model (what a bench would not know)")
     p.set_defaults(func=run)
 
 
 def describe(meta: dict) -> list[str]:
     st = meta["stability"]["design"]
+    src = meta.get("model_source", {})
     lines = [
+        f"design model: {src.get('kind', 'fe')}" + (f" ({src.get('method')}, from {src.get('sweep')})"
+                                                    if src.get("kind") == "identified" else " (the rig's FE model)"),
         f"{meta['rig']}: {meta['law']} at {meta['rate_hz']:g} Hz, R = {meta['weighting']:g} ({meta['gains']} gains)",
         f"  controlled modes {meta['control_modes']}, observer modes {meta['observer_modes']} "
         f"(of {meta['design_modes']}): " + ", ".join(f"{f:.1f}" for f in meta["frequencies_hz"]) + " Hz",
@@ -39,17 +47,37 @@ def describe(meta: dict) -> list[str]:
     return lines
 
 
+def _load_model(path: str, rig):
+    """A modal model for ``rig`` (identified from a sweep of it), or a one-line error."""
+    from controller.cli import UsageError
+    from controller.modal_model import ModalModel, ModelFileError
+
+    try:
+        mm = ModalModel.load(path)
+    except ModelFileError as exc:
+        raise UsageError(str(exc)) from None
+    if mm.meta.get("rig") not in (None, rig.name):
+        raise UsageError(f"{path}: the model is of rig {mm.meta['rig']!r}, not {rig.name!r}")
+    mm.source = {**mm.source, "file": str(path)}
+    return mm
+
+
 def run(args) -> int:
     from controller import runtime_design as rd
     from plant_emulator import rig as rigmod
 
     r = rigmod.load(args.rig)
-    d = rd.build(r, args.rate)
+    model = _load_model(args.model, r) if args.model else None
+    d = rd.build(r, args.rate, check_truth=args.check_truth, model=model)
+    from controller import robustness
+
+    d.meta["robustness"] = robustness.analyse(d)
     d.meta["clamp_v"] = d.clamp.tolist()
     d.save(args.output)
     if args.json:
         print(json.dumps({**d.meta, "file": args.output}, indent=2))
     else:
         print("\n".join(describe(d.meta)))
+        print("\n".join(robustness.describe(d.meta["robustness"])))
         print(f"  written to {args.output}")
     return 0

@@ -1,0 +1,325 @@
+"""Modal identification from a sweep: natural frequencies, damping ratios, and per mode the input
+gain of each actuator and the output gain of each sensor.
+
+1. Modes are located on the measured FRF (peaks of the mode indicator function, the sum over all
+   (sensor, actuator) pairs of ``|H|^2`` normalised per pair).
+2. Poles: LSCF (least-squares complex frequency, a common-denominator fit of every FRF at once)
+   from sdypy-ema, with its stabilisation and the stable pole closest to each peak.
+3. Refinement in the time domain (output error, variable projection): every mode's exact
+   zero-order-hold response to the voltage the amplifier really held (see
+   :func:`controller.sweep.held_voltages`) is fitted to every measured sample, with a
+   quasi-static term per (sensor, actuator) for the modes outside the band and an offset per
+   sensor. Frequencies and damping are the nonlinear parameters (scipy least_squares); the modal
+   gains are linear (least squares) given them. This is what makes the estimate immune to the
+   samples a loaded host skips: missing readings are left out of the fit, and the input is
+   exactly what was held, so no hold error becomes noise.
+4. Per mode the (sensor x actuator) gain matrix is split into its rank-one factors
+   ``C[:, k] Bv[k]`` (SVD); the free scale of the modal coordinate is fixed by the FE model's input
+   gain of the mode it pairs with when one is given (else ``|Bv[k]| = 1``).
+"""
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .modal_model import ModalModel
+
+
+class IdentifyError(ValueError):
+    """A sweep that cannot be identified (names why)."""
+
+
+#: Refuse a sweep whose median coherence over the lines near the modes is below this.
+MIN_COHERENCE = 0.3
+#: A mode is a peak at least this much (dB) above its surroundings in the mode indicator function.
+PEAK_PROMINENCE_DB = 20.0
+
+
+@dataclass
+class Sweep:
+    path: str
+    meta: dict
+    arrays: dict
+
+    @property
+    def dt(self) -> float:
+        return float(self.meta["dt"])
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(arrays.pop("meta").tobytes().decode())
+    except FileNotFoundError:
+        raise IdentifyError(f"{path}: no such file") from None
+    except Exception as exc:
+        raise IdentifyError(f"{path}: not a sweep file ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != "piezohil-sweep":
+        raise IdentifyError(f"{path}: not a sweep file from `piezohil sweep`")
+    need = {"f", "H", "coherence", "y", "u_held", "ok"}
+    if missing := sorted(need - set(arrays)):
+        raise IdentifyError(f"{path}: missing array(s) {', '.join(missing)}")
+    return Sweep(str(path), meta, arrays)
+
+
+def check_rig(sw: Sweep, rig) -> None:
+    """Refuse a sweep of another rig (name, actuators or sensors differ)."""
+    m = sw.meta
+    problems = []
+    if m["rig"] != rig.name:
+        problems.append(f"the sweep is of rig {m['rig']!r}, not {rig.name!r}")
+    kinds = [s.kind for s in rig.sensors]
+    places = [s.element if s.kind == "strain" else s.node for s in rig.sensors]
+    if kinds != m["sensor_kinds"] or places != m["sensor_places"]:
+        problems.append(f"sensors differ (sweep {list(zip(m['sensor_kinds'], m['sensor_places']))}, "
+                        f"rig {list(zip(kinds, places))})")
+    acts = [a.element for a in rig.beam.actuators]
+    if acts != m["actuator_elements"]:
+        problems.append(f"actuators differ (sweep on elements {m['actuator_elements']}, rig {acts})")
+    if problems:
+        raise IdentifyError("refusing the sweep: " + "; ".join(problems))
+
+
+def mode_indicator(H: np.ndarray) -> np.ndarray:
+    """Sum over (sensor, actuator) pairs of ``|H|^2`` normalised by each pair's peak (nf,)."""
+    a = np.abs(H.reshape(H.shape[0], -1)) ** 2
+    return np.sum(a / np.maximum(a.max(axis=0), 1e-300), axis=1)
+
+
+def find_modes(f: np.ndarray, H: np.ndarray, k: int | None) -> np.ndarray:
+    """Frequencies [Hz] of the ``k`` most prominent peaks (all above the prominence threshold
+    when ``k`` is None), ascending."""
+    from scipy.signal import find_peaks
+
+    mif = 10 * np.log10(mode_indicator(H) + 1e-300)
+    df = f[1] - f[0]
+    # Smooth over about 1 Hz: the noise of a single line must not make a peak.
+    w = max(1, int(round(1.0 / df)))
+    sm = np.convolve(mif, np.ones(w) / w, mode="same") if w > 1 else mif
+    peaks, props = find_peaks(sm, prominence=3.0, distance=max(1, int(round(5.0 / df))))
+    prom = props["prominences"]
+    order = np.argsort(prom)[::-1]
+    if k is None:
+        order = order[prom[order] >= PEAK_PROMINENCE_DB]
+    else:
+        order = order[:k]
+    # Each peak at the highest raw line within +-w lines.
+    out = []
+    for i in peaks[order]:
+        lo, hi = max(0, i - w), min(len(f), i + w + 1)
+        out.append(f[lo + int(np.argmax(mif[lo:hi]))])
+    return np.sort(np.array(out, float))
+
+
+def lscf_poles(f: np.ndarray, H: np.ndarray, approx_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LSCF poles (sdypy-ema) nearest ``approx_hz``: ``(f_n [Hz], zeta)``; NaN where none is found."""
+    import sdypy.EMA as EMA
+
+    frf = H.reshape(H.shape[0], -1).T  # (pairs, nf)
+    order = int(min(60, max(12, 4 * len(approx_hz) + 8)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = EMA.Model(frf=frf, freq=f, lower=float(f[0]), upper=float(f[-1]), pol_order_high=order,
+                      frf_form="receptance")
+        import contextlib
+        import io
+
+        with contextlib.redirect_stderr(io.StringIO()):
+            m.get_poles(show_progress=False)
+        fn, zn = np.full(len(approx_hz), np.nan), np.full(len(approx_hz), np.nan)
+        try:
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                m.select_closest_poles(list(approx_hz), f_window=max(4.0, 20 * (f[1] - f[0])))
+            fn[:], zn[:] = np.asarray(m.nat_freq, float), np.asarray(m.nat_xi, float)
+        except Exception:  # no stable pole near a peak: the refinement starts from the peak
+            pass
+    return fn, zn
+
+
+def zoh_filter(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(b, a)`` of the exact ZOH response of ``u'' + 2 zeta w u' + w^2 u = v`` (output ``u``)
+    for scipy.signal.lfilter: ``y_k`` answers ``v`` held up to ``t_k`` (one-sample delay included)."""
+    w, z = omega, zeta
+    wd = w * np.sqrt(1 - z**2)
+    e = np.exp(-z * w * dt)
+    c, s = np.cos(wd * dt), np.sin(wd * dt)
+    a12 = e * s / wd
+    a11 = e * c + z * w * a12
+    a22 = e * c - z * w * a12
+    a21 = -(w**2) * a12
+    b1 = (1 - a11) / w**2
+    b2 = a12
+    return (np.array([0.0, b1, a12 * b2 - a22 * b1]),
+            np.array([1.0, -(a11 + a22), a11 * a22 - a12 * a21]))
+
+
+class OutputError:
+    """The time-domain fit: readings ``y`` (N, p) where ``ok``, held voltages ``u`` (N, m)."""
+
+    def __init__(self, y, ok, u, dt):
+        self.dt = dt
+        self.u = np.asarray(u, float)
+        self.ok = np.asarray(ok, bool)
+        y = np.asarray(y, float)
+        self.y = y[self.ok]
+        self.scale = np.sqrt(np.mean(self.y**2, axis=0)) + 1e-300
+        self.yn = self.y / self.scale
+        N, m = self.u.shape
+        static = np.vstack([np.zeros((1, m)), self.u[:-1]])  # quasi-static: the held voltage
+        self.fixed = np.hstack([static, np.ones((N, 1))])[self.ok]
+
+    def basis(self, omega, zeta) -> np.ndarray:
+        """Per mode two columns per actuator: the response through ``z^-1 / a(z)`` and
+        ``z^-2 / a(z)``, so the fitted numerator is free (any residue phase). A setpoint that reached
+        the amplifier a sample late now and then (a loaded host) tilts the phase of the modal
+        constant; with a free numerator that tilt goes into the numerator, not into the damping."""
+        from scipy.signal import lfilter
+
+        cols = []
+        for w, z in zip(omega, zeta):
+            _, a = zoh_filter(w, z, self.dt)
+            x = lfilter([0.0, 1.0], a, self.u, axis=0)  # (N, m)
+            cols += [x, np.vstack([np.zeros((1, x.shape[1])), x[:-1]])]
+        return np.hstack(cols + [np.zeros((len(self.u), 0))])[self.ok]
+
+    def solve(self, omega, zeta) -> tuple[np.ndarray, np.ndarray]:
+        """Linear gains ``G`` ((n m + m + 1), p) and the normalised residual (n_ok, p)."""
+        Phi = np.hstack([self.basis(omega, zeta), self.fixed])
+        cs = np.sqrt(np.sum(Phi**2, axis=0)) + 1e-300
+        G, *_ = np.linalg.lstsq(Phi / cs, self.yn, rcond=None)
+        G = G / cs[:, None]
+        return G, self.yn - Phi @ G
+
+    def refine(self, f0, z0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        from scipy.optimize import least_squares
+
+        n = len(f0)
+        x0 = np.concatenate([np.log(2 * np.pi * np.asarray(f0)), np.log(np.clip(z0, 1e-5, 0.5))])
+
+        def res(x):
+            _, r = self.solve(np.exp(x[:n]), np.exp(x[n:]))
+            return r.ravel()
+
+        # Frequencies within +-5 % of the start (LSCF is far closer than that), damping in [1e-5, 0.3].
+        lo = np.concatenate([x0[:n] - 0.05, np.full(n, np.log(1e-5))])
+        hi = np.concatenate([x0[:n] + 0.05, np.full(n, np.log(0.3))])
+        x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+        sol = least_squares(res, x0, bounds=(lo, hi), x_scale=np.concatenate([np.full(n, 1e-3), np.full(n, 0.3)]),
+                            diff_step=np.concatenate([np.full(n, 1e-7), np.full(n, 1e-4)]), max_nfev=60 * (n + 1))
+        om, ze = np.exp(sol.x[:n]), np.exp(sol.x[n:])
+        G, r = self.solve(om, ze)
+        fit = 1.0 - float(np.sum(r**2) / np.sum(self.yn**2))
+        return om, ze, G, fit
+
+
+def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> tuple[ModalModel, dict]:
+    """The modal model of a sweep and its report (per mode: frequency, damping, fit quality)."""
+    a = sw.arrays
+    f, H, coh = a["f"], a["H"], a["coherence"]
+    dt = sw.dt
+    if np.any(np.asarray(sw.meta.get("segments", [2])) < 2):
+        raise IdentifyError("the sweep has fewer than 2 averaged periods per actuator: no coherence to judge it by")
+    peaks = find_modes(f, H, k)
+    if peaks.size == 0:
+        raise IdentifyError(f"no resonance stands {PEAK_PROMINENCE_DB:g} dB out of the FRF in "
+                            f"{f[0]:g}-{f[-1]:g} Hz: raise --level or check the actuator and sensors")
+    # Coherence near the modes (within 1 % of each peak): too little is a sweep drowned in noise.
+    near = np.zeros(len(f), bool)
+    for fp in peaks:
+        near |= np.abs(f - fp) <= max(0.01 * fp, 2 * (f[1] - f[0]))
+    coh_near = float(np.nanmedian(coh[near])) if np.isfinite(coh[near]).any() else float("nan")
+    coh_band = float(np.nanmedian(coh)) if np.isfinite(coh).any() else float("nan")
+    if not coh_near >= MIN_COHERENCE:
+        raise IdentifyError(f"refusing the sweep: median coherence {coh_near:.2f} near the resonances "
+                            f"(band {f[0]:g}-{f[-1]:g} Hz) is below {MIN_COHERENCE:g}: too much noise or "
+                            "lost samples; raise --level, lengthen --duration, or check the link")
+    fl, zl = lscf_poles(f, H, peaks)
+    fl = np.where(fl > 0, fl, np.nan)
+    f0 = np.where(np.isfinite(fl) & (np.abs(fl - peaks) < 0.02 * peaks), fl, peaks)
+    z0 = np.where(np.isfinite(zl) & (zl > 0) & (zl < 0.3), zl, 0.01)
+    oe = OutputError(a["y"], a["ok"], a["u_held"], dt)
+    om, ze, G, fit = oe.refine(f0, z0)
+    om_raw, ze_raw = om.copy(), ze.copy()
+    if not np.all(np.isfinite(om)) or fit <= 0:
+        raise IdentifyError(f"the time-domain fit failed (fit {fit:.3f}): too much noise or too few samples")
+    order = np.argsort(om)
+    om, ze = om[order], ze[order]
+    n, m, p = len(om), oe.u.shape[1], oe.y.shape[1]
+    num = (G[: 2 * n * m] * oe.scale[None, :]).reshape(n, 2, m, p)  # mode, numerator coefficient, actuator, sensor
+    gains = np.zeros((n, m, p))
+    for i in range(n):  # the modal gain: the free numerator projected on the exact ZOH one
+        b, _ = zoh_filter(om_raw[i], ze_raw[i], dt)
+        bz = b[1:]
+        gains[i] = np.einsum("c,cap->ap", bz, num[i]) / (bz @ bz)
+    gains = gains[order]
+    Bv = np.zeros((n, m))
+    C = np.zeros((p, n))
+    rank1 = []
+    for i in range(n):
+        U, s, Vt = np.linalg.svd(gains[i].T)  # (p, m)
+        c, b = U[:, 0] * s[0], Vt[0]
+        rank1.append(float(s[0] ** 2 / max(np.sum(s**2), 1e-300)))
+        Bv[i], C[:, i] = b, c
+    pairs = pair_with(om, C, fe) if fe is not None else [None] * n
+    for i, j in enumerate(pairs):
+        ref = fe.Bv[j] if j is not None else None
+        scale = np.linalg.norm(ref) if ref is not None and np.linalg.norm(ref) > 0 else 1.0
+        sign = np.sign(Bv[i] @ ref) if ref is not None and Bv[i] @ ref != 0 else 1.0
+        Bv[i] *= scale * sign
+        C[:, i] /= scale * sign
+    model = ModalModel(om, ze, Bv, C, {"kind": "identified", "sweep": str(Path(sw.path).resolve()),
+                                       "method": "LSCF (sdypy-ema) poles, time-domain output-error refinement",
+                                       "rig": sw.meta["rig"], "band_hz": sw.meta["band_hz"]},
+                       {"rig": sw.meta["rig"], "sensor_kinds": sw.meta["sensor_kinds"],
+                        "sensor_places": sw.meta["sensor_places"], "actuator_elements": sw.meta["actuator_elements"]})
+    # Fit quality on the FRF: per mode, 1 - relative residual over the lines within +-1 % of it.
+    Hm = model.frf(f, dt)
+    modes = []
+    for i in range(n):
+        fi = om[i] / (2 * np.pi)
+        sel = np.abs(f - fi) <= max(0.01 * fi, 3 * (f[1] - f[0]))
+        num = np.sum(np.abs(H[sel] - Hm[sel]) ** 2)
+        den = np.sum(np.abs(H[sel]) ** 2) + 1e-300
+        j = pairs[i]
+        modes.append({"mode": i + 1, "frequency_hz": float(fi), "damping": float(ze[i]),
+                      "lscf_frequency_hz": float(fl[order[i]]) if np.isfinite(fl[order[i]]) else None,
+                      "lscf_damping": float(zl[order[i]]) if np.isfinite(zl[order[i]]) else None,
+                      "frf_fit": float(1 - num / den), "rank_one": rank1[i],
+                      "coherence": float(np.nanmedian(coh[sel])) if np.isfinite(coh[sel]).any() else None,
+                      "fe_mode": None if j is None else j + 1,
+                      "fe_frequency_hz": None if j is None else float(fe.omega[j] / (2 * np.pi))})
+    report = {"rig": sw.meta["rig"], "sweep": sw.path, "frequencies_hz": model.frequencies_hz.tolist(),
+              "damping": model.zeta.tolist(), "modes": modes, "time_fit": fit,
+              "median_coherence_near_modes": coh_near, "median_coherence_band": coh_band,
+              "peaks_hz": peaks.tolist(), "band_hz": sw.meta["band_hz"]}
+    model.meta["fit"] = {"time_fit": fit, "modes": modes}
+    return model, report
+
+
+def pair_with(omega: np.ndarray, C: np.ndarray, fe: ModalModel) -> list[int | None]:
+    """Each identified mode's FE partner: the unused FE mode whose sensor pattern (column of C)
+    is most alike (MAC), ties to the nearer frequency (a plant can be 30 % off its FE model, which
+    puts the nearest FE frequency on another mode)."""
+    out: list[int | None] = []
+    used: set[int] = set()
+    for i, w in enumerate(omega):
+        cands = [j for j in range(fe.n_modes) if j not in used]
+        if not cands or fe.C.shape[0] != C.shape[0]:
+            out.append(None)
+            continue
+
+        def score(j):
+            a, b = C[:, i], fe.C[:, j]
+            mac = (a @ b) ** 2 / max((a @ a) * (b @ b), 1e-300)
+            return (round(mac, 2), -abs(np.log(fe.omega[j] / w)))
+
+        j = max(cands, key=score)
+        used.add(j)
+        out.append(j)
+    return out
