@@ -162,10 +162,14 @@ def zoh_filter(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.nda
 class OutputError:
     """The time-domain fit: readings ``y`` (N, p) where ``ok``, held voltages ``u`` (N, m)."""
 
-    def __init__(self, y, ok, u, dt):
+    def __init__(self, y, ok, u, dt, stride: int = 1):
         self.dt = dt
         self.u = np.asarray(u, float)
-        self.ok = np.asarray(ok, bool)
+        self.ok = np.asarray(ok, bool).copy()
+        if stride > 1:  # every stride-th measured sample: the iterations' cheaper residual
+            keep = np.zeros(len(self.ok), bool)
+            keep[np.flatnonzero(self.ok)[::stride]] = True
+            self.ok = keep
         y = np.asarray(y, float)
         self.y = y[self.ok]
         self.scale = np.sqrt(np.mean(self.y**2, axis=0)) + 1e-300
@@ -173,30 +177,43 @@ class OutputError:
         N, m = self.u.shape
         static = np.vstack([np.zeros((1, m)), self.u[:-1]])  # quasi-static: the held voltage
         self.fixed = np.hstack([static, np.ones((N, 1))])[self.ok]
+        idx = np.flatnonzero(self.ok)
+        self._prev = np.maximum(idx - 1, 0)  # the sample before each measured one (z^-1 column)
+        self._first_ok = idx == 0
 
     def basis(self, omega, zeta) -> np.ndarray:
         """Per mode two columns per actuator: the response through ``z^-1 / a(z)`` and
         ``z^-2 / a(z)``, so the fitted numerator is free (any residue phase). A setpoint that reached
         the amplifier a sample late now and then (a loaded host) tilts the phase of the modal
-        constant; with a free numerator that tilt goes into the numerator, not into the damping."""
+        constant; with a free numerator that tilt goes into the numerator, not into the damping.
+        Then the fixed columns (quasi-static term, offset). Rows: the measured samples only."""
         from scipy.signal import lfilter
 
-        cols = []
+        N, m = self.u.shape
+        Phi = np.empty((int(self.ok.sum()), 2 * len(omega) * m + self.fixed.shape[1]))
+        col = 0
         for w, z in zip(omega, zeta):
             _, a = zoh_filter(w, z, self.dt)
-            x = lfilter([0.0, 1.0], a, self.u, axis=0)  # (N, m)
-            cols += [x, np.vstack([np.zeros((1, x.shape[1])), x[:-1]])]
-        return np.hstack(cols + [np.zeros((len(self.u), 0))])[self.ok]
+            for j in range(m):
+                x = lfilter([0.0, 1.0], a, self.u[:, j])
+                Phi[:, col] = x[self.ok]
+                Phi[:, col + 1] = x[self._prev]
+                Phi[self._first_ok, col + 1] = 0.0
+                col += 2
+        Phi[:, col:] = self.fixed
+        return Phi
 
     def solve(self, omega, zeta) -> tuple[np.ndarray, np.ndarray]:
-        """Linear gains ``G`` ((n m + m + 1), p) and the normalised residual (n_ok, p)."""
-        Phi = np.hstack([self.basis(omega, zeta), self.fixed])
-        cs = np.sqrt(np.sum(Phi**2, axis=0)) + 1e-300
-        G, *_ = np.linalg.lstsq(Phi / cs, self.yn, rcond=None)
-        G = G / cs[:, None]
-        return G, self.yn - Phi @ G
+        """Linear gains ``G`` ((2 n m + m + 1), p) and the normalised residual (n_ok, p)."""
+        Phi = self.basis(omega, zeta)
+        cs = np.sqrt(np.einsum("ij,ij->j", Phi, Phi)) + 1e-300
+        Pn = Phi / cs
+        # Normal equations of the column-scaled basis (a handful of columns: far cheaper than an
+        # SVD of the tall matrix, and well enough conditioned once the columns are normalised).
+        G = np.linalg.solve(Pn.T @ Pn + 1e-12 * np.eye(Pn.shape[1]), Pn.T @ self.yn)
+        return G / cs[:, None], self.yn - Pn @ G
 
-    def refine(self, f0, z0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    def refine(self, f0, z0, max_nfev: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         from scipy.optimize import least_squares
 
         n = len(f0)
@@ -211,11 +228,25 @@ class OutputError:
         hi = np.concatenate([x0[:n] + 0.05, np.full(n, np.log(0.3))])
         x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
         sol = least_squares(res, x0, bounds=(lo, hi), x_scale=np.concatenate([np.full(n, 1e-3), np.full(n, 0.3)]),
-                            diff_step=np.concatenate([np.full(n, 1e-7), np.full(n, 1e-4)]), max_nfev=60 * (n + 1))
+                            diff_step=np.concatenate([np.full(n, 1e-7), np.full(n, 1e-4)]),
+                            max_nfev=max_nfev or 60 * (n + 1))
         om, ze = np.exp(sol.x[:n]), np.exp(sol.x[n:])
         G, r = self.solve(om, ze)
         fit = 1.0 - float(np.sum(r**2) / np.sum(self.yn**2))
         return om, ze, G, fit
+
+
+def output_error_fit(y, ok, u, dt, f0, z0):
+    """The refinement in two stages: iterate on a thinned residual (at most :data:`FIT_ROWS`
+    measured samples: the cost is in the residual's length), then polish on every measured sample."""
+    stride = max(1, int(np.ceil(np.sum(ok) / FIT_ROWS)))
+    om, ze, _, _ = OutputError(y, ok, u, dt, stride).refine(f0, z0)
+    full = OutputError(y, ok, u, dt)
+    return full, full.refine(om / (2 * np.pi), ze, max_nfev=4 * len(om) + 2)
+
+
+#: Samples the iterations of the time-domain fit use (every k-th measured one).
+FIT_ROWS = 12000
 
 
 def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> tuple[ModalModel, dict]:
@@ -243,8 +274,7 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
     fl = np.where(fl > 0, fl, np.nan)
     f0 = np.where(np.isfinite(fl) & (np.abs(fl - peaks) < 0.02 * peaks), fl, peaks)
     z0 = np.where(np.isfinite(zl) & (zl > 0) & (zl < 0.3), zl, 0.01)
-    oe = OutputError(a["y"], a["ok"], a["u_held"], dt)
-    om, ze, G, fit = oe.refine(f0, z0)
+    oe, (om, ze, G, fit) = output_error_fit(a["y"], a["ok"], a["u_held"], dt, f0, z0)
     om_raw, ze_raw = om.copy(), ze.copy()
     if not np.all(np.isfinite(om)) or fit <= 0:
         raise IdentifyError(f"the time-domain fit failed (fit {fit:.3f}): too much noise or too few samples")

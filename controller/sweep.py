@@ -30,11 +30,18 @@ class SweepController(Controller):
     def __init__(self, d, link, plan: np.ndarray, options: Options | None = None, law: bool = False,
                  full_scale=None):
         super().__init__(d, _SentLog(link, self), None, options or Options())
+        self.law = law
+        fs = np.asarray(full_scale if full_scale is not None else d.meta["sensor_full_scale"], float)
+        self._sat = fs * (1 - 1.5 / 32767)  # within 1.5 LSB of full scale: the ADC clipped
+        self.reset(plan)
+
+    def reset(self, plan: np.ndarray) -> None:
+        """A new recording with a new plan; the observer's state and the sample count carry on
+        (several phases on one armed-and-disarmed controller, as the demo does)."""
         self._nxt = 0
         self.plan = np.asarray(plan, float)
-        n, p = len(self.plan), d.n_inputs
+        n, p = len(self.plan), self.d.n_inputs
         self.n = n
-        self.law = law
         self.y = np.full((n, p), np.nan)
         self.t_us = np.zeros(n, np.int64)
         self.got = np.zeros(n, bool)  # sample j arrived
@@ -42,8 +49,6 @@ class SweepController(Controller):
         self.sent[0] = True  # s[0] = 0 V: the amplifier holds 0 V when armed
         self.j0: int | None = None
         self.done = False
-        fs = np.asarray(full_scale if full_scale is not None else d.meta["sensor_full_scale"], float)
-        self._sat = fs * (1 - 1.5 / 32767)  # within 1.5 LSB of full scale: the ADC clipped
         self.saturated = 0
 
     def update(self, sample):

@@ -53,7 +53,9 @@ def run(args) -> int:
 
         curves = frf_plot.identify_curves(sw, model, fe)
         if args.plot:
-            frf_plot.bode_png(args.plot, curves, f"{sw.meta['rig']}: FE model, identified, measured")
+            sens, acts = frf_plot.pair_names(sw.meta)
+            frf_plot.bode_png(args.plot, curves, f"{sw.meta['rig']}: measured (H1), identified and FE model, "
+                              f"volts to readings", sens, acts)
             rep["plot"] = args.plot
         if args.csv:
             frf_plot.write_csv(args.csv, curves)

@@ -1,0 +1,226 @@
+"""Bench commissioning end to end, two real processes over a pty (issue 11): the emulator's plant is
+unlike the rig (refine 10, consistent mass, damping 0.003, stiffness -10 %, mass +5 %); `piezohil
+sweep` measures it over the link, `piezohil identify` fits its modes, `piezohil design --model`
+designs from them, and the loop's tip attenuation on that plant comes back."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+RIG = "steel-cantilever"
+MISMATCH = ('\n[emulator]\nrefine = 10\nmass_matrix = "consistent"\ndamping = 0.003\n'
+            'stiffness_error = -0.10\nmass_error = 0.05\n')
+
+
+def cli(*args, timeout=240):
+    return subprocess.run([sys.executable, "-m", "controller.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=ENV)
+
+
+class Emulator:
+    def __init__(self, plant):
+        self.p = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", str(plant), "--link", "pty",
+                                   "--no-schedule", "--duration", "300"], stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
+        line = self.p.stdout.readline()
+        assert line, self.p.stderr.read()
+        self.url = json.loads(line)["peer_url"]
+
+    def stop(self) -> dict:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+        out, _ = self.p.communicate(timeout=30)
+        return json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1])
+
+
+def truth_model(plant):
+    from controller.modal_model import from_truth
+    from plant_emulator import rig as rigmod, truth as truthmod
+
+    r = rigmod.load(plant)
+    return from_truth(truthmod.build(r), r, {"kind": "truth"})
+
+
+def sampled_poles(tm, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """The truth modes as the sampled loop sees them: a mode above the Nyquist frequency shows at its
+    alias ``|f - round(f / rate) rate|`` with the same decay rate ``zeta w`` (the ZOH keeps the pole
+    radius ``exp(-zeta w dt)``), so with damping ``zeta w / w_alias``."""
+    f, z = tm.frequencies_hz, tm.zeta
+    fa = np.abs(f - np.round(f / rate) * rate)
+    return fa, z * f / np.maximum(fa, 1e-9)
+
+
+@pytest.fixture(scope="module")
+def commissioned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("commission")
+    from plant_emulator import rig as rigmod
+
+    plant = out / "mismatched.toml"
+    plant.write_text((Path(rigmod.__file__).parent / "rigs" / f"{RIG}.toml").read_text() + MISMATCH)
+    emu = Emulator(plant)
+    try:
+        sw = cli("sweep", RIG, "--link", emu.url, "--json", "-o", out / "sweep.npz")
+    finally:
+        summary = emu.stop()
+    assert sw.returncode == 0, sw.stderr + sw.stdout
+    ident = cli("identify", out / "sweep.npz", "--rig", RIG, "--json", "-o", out / "model.npz",
+                "--plot", out / "bode.png", "--csv", out / "bode.csv")
+    assert ident.returncode == 0, ident.stderr + ident.stdout
+    return {"out": out, "plant": plant, "sweep": json.loads(sw.stdout), "emulator": summary,
+            "identify": json.loads(ident.stdout)}
+
+
+def test_sweep_stays_within_its_level(commissioned):
+    """What the amplifier applied (measured in the emulator's process) never exceeded the sweep's
+    stated level, itself at most half of the clamp; the run ended at 0 V, disarmed."""
+    sw, emu = commissioned["sweep"], commissioned["emulator"]
+    assert sw["level_v"] <= 0.5 * min(sw["clamp_v"])
+    assert 0.9 * sw["level_v"] <= emu["max_abs_voltage_v"] <= sw["level_v"] + 1e-6
+    assert emu["commands"]["ARM"] == 1 and emu["commands"]["DISARM"] >= 1
+    assert sw["saturated_samples"] == 0
+
+
+def test_identified_modes_match_the_truth_model(commissioned):
+    """Against the emulator's truth (not the FE model, which is 9-72 % off): every identified mode
+    within 1 % of a truth mode's frequency and, when the host served the plant in time, within 25 %
+    of its damping ratio. A host that skips many emulator steps also delivers setpoints late at
+    random, an input error the fit cannot see: its time-domain fit then drops (0.46 at 60 % skipped
+    steps, where mode 1's damping came out 41 % low), and only the frequencies are judged."""
+    rep = commissioned["identify"]
+    tm = truth_model(commissioned["plant"])
+    f_t, z_t = sampled_poles(tm, commissioned["sweep"]["rate_hz"])
+    visible = z_t < 0.05  # an alias with more damping than that makes no resonance to find
+    f_t, z_t = f_t[visible], z_t[visible]  # the first three stay first: they are below the Nyquist frequency
+    print("identified", rep["frequencies_hz"], rep["damping"], "time fit", rep["time_fit"])
+    assert len(rep["frequencies_hz"]) >= 3, rep
+    for f, z in zip(rep["frequencies_hz"], rep["damping"]):
+        j = int(np.argmin(np.abs(f_t - f)))
+        assert abs(f / f_t[j] - 1) < 0.01, (f, f_t[j])
+        if rep["time_fit"] >= 0.9 and j < 3:
+            assert abs(z / z_t[j] - 1) < 0.25, (f, z, z_t[j])
+    # The three modes of the truth model below the Nyquist frequency are all found (aliases of
+    # higher ones may be found too: they are the sampled plant's modes as much as these).
+    for ft in tm.frequencies_hz[:3]:
+        assert min(abs(np.array(rep["frequencies_hz"]) / ft - 1)) < 0.01
+    if rep["time_fit"] < 0.9:
+        pytest.skip(f"damping not judged: the loaded host degraded the sweep (time-domain fit {rep['time_fit']:.2f})")
+
+
+def test_bode_figure_and_csv(commissioned):
+    out = commissioned["out"]
+    assert (out / "bode.png").stat().st_size > 30_000
+    head = (out / "bode.csv").read_text().splitlines()[:2]
+    assert head[0] == "curve,sensor,actuator,f_hz,magnitude_db,phase_deg"
+    assert head[1].startswith("measured (H1),1,1,")
+
+
+def test_identify_refuses_another_rig_and_a_noisy_sweep(commissioned, tmp_path):
+    out = commissioned["out"]
+    p = cli("identify", out / "sweep.npz", "--rig", "aluminium-cantilever", "-o", tmp_path / "m.npz")
+    assert p.returncode == 2 and "refusing the sweep" in p.stderr and "aluminium-cantilever" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    with np.load(out / "sweep.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["coherence"] = np.full_like(arrays["coherence"], 0.1)
+    np.savez(tmp_path / "noisy.npz", **arrays)
+    p = cli("identify", tmp_path / "noisy.npz", "-o", tmp_path / "m.npz")
+    assert p.returncode == 2 and "coherence" in p.stderr, p.stderr
+
+
+@pytest.fixture(scope="module")
+def designs(commissioned, tmp_path_factory):
+    from controller.design_file import RuntimeDesign
+
+    out = tmp_path_factory.mktemp("designs")
+    for name, extra in (("fe", []), ("id", ["--model", commissioned["out"] / "model.npz"])):
+        p = cli("design", RIG, "-o", out / f"{name}.npz", *extra)
+        assert p.returncode == 0, p.stderr
+    return {k: out / f"{k}.npz" for k in ("fe", "id")}, {k: RuntimeDesign.load(out / f"{k}.npz") for k in ("fe", "id")}
+
+
+def test_identified_design_records_its_model_and_range(designs):
+    _, d = designs
+    assert d["id"].meta["model_source"]["kind"] == "identified"
+    assert d["id"].meta["model_source"]["sweep"].endswith("sweep.npz")
+    assert d["fe"].meta["model_source"]["kind"] == "fe"
+    assert "truth" not in d["fe"].meta["stability"]  # the [emulator] table is not read unless asked
+    fr = d["id"].meta["robustness"]["freq_range"]
+    assert fr[0] <= 0.9 and fr[1] >= 1.0
+
+
+def test_identified_design_restores_the_attenuation_exactly(commissioned, designs):
+    """On an ideal host (exact ZOH simulation of the truth model with the runtime's observer and law):
+    the identified design on the mismatched plant within 15 % of the FE design on its matched plant,
+    and the FE design on the mismatched plant far below both (measured 6.3x, 5.7x and 2.7x)."""
+    from controller.impulse_check import simulate_attenuation
+    from plant_emulator import rig as rigmod, truth as truthmod
+    from plant_emulator.rig import EmulatorConfig
+
+    _, d = designs
+    mis = truthmod.build(rigmod.load(commissioned["plant"]))
+    matched = truthmod.build(rigmod.load(RIG), EmulatorConfig())
+    a = {k: simulate_attenuation(d[k[0]], plant, 4, 4, 0.1, 1e-3)["tip_attenuation"]
+         for k, plant in ((("fe", "matched"), matched), (("fe", "mismatched"), mis), (("id", "mismatched"), mis))}
+    print("simulated attenuation", a)
+    assert a[("id", "mismatched")] >= 0.85 * a[("fe", "matched")], a
+    assert a[("fe", "mismatched")] < 0.6 * a[("fe", "matched")], a
+
+
+def test_identified_design_restores_the_attenuation_over_the_link(commissioned, designs):
+    """The same, measured like the demo in two processes over a pty. The identified design beats the
+    FE design on the mismatched plant always; it is within 15 % of the matched case when the host
+    served the emulator in time (under 10 % of its steps skipped: a loaded host skips steps and
+    delivers setpoints late, which slows every loop's decay and measured 3.3x against 5.5x at a
+    load of 10 on 2 cores)."""
+    from controller.impulse_check import impulse_attenuation
+    from firmware_protocol.links import open_link
+
+    paths, d = designs
+
+    def att(key, plant):
+        emu = Emulator(plant)
+        try:
+            link = open_link(emu.url, role="controller", node=1)
+            try:
+                res = impulse_attenuation(d[key], link)
+            finally:
+                link.close()
+        finally:
+            s = emu.stop()
+        assert set(res["phases"].values()) == {"stopped"}, res
+        assert s["max_abs_voltage_v"] <= d[key].clamp.max()
+        res["skipped"] = s["missed_steps"] / max(1, s["missed_steps"] + s["steps"])
+        return res
+
+    matched = att("fe", RIG)
+    identified = att("id", commissioned["plant"])
+    fe_on_mismatch = att("fe", commissioned["plant"])
+    a = {k: (v["tip_attenuation"], round(v["skipped"], 3))
+         for k, v in (("matched", matched), ("identified", identified), ("fe_on_mismatch", fe_on_mismatch))}
+    print("attenuation over the link (value, fraction of emulator steps skipped):", a)
+    assert identified["tip_attenuation"] > 1.3 * fe_on_mismatch["tip_attenuation"], a
+    if max(matched["skipped"], identified["skipped"]) > 0.10:
+        pytest.skip(f"the host skipped too many emulator steps to judge 15 %: {a}")
+    assert identified["tip_attenuation"] >= 0.85 * matched["tip_attenuation"], a
+
+
+def test_control_refuses_a_design_whose_range_excludes_the_measured_plant(commissioned, tmp_path):
+    out = commissioned["out"]
+    p = cli("design", RIG, "-o", tmp_path / "fe.npz")
+    assert p.returncode == 0, p.stderr
+    p = cli("control", tmp_path / "fe.npz", "--link", "serial:///dev/null-nothing", "--model", out / "model.npz")
+    assert p.returncode == 2 and "outside the design's stable range" in p.stderr, p.stderr
+    p = cli("design", RIG, "-o", tmp_path / "id.npz", "--model", out / "model.npz")
+    assert p.returncode == 0, p.stderr
+    p = cli("control", tmp_path / "id.npz", "--link", "serial:///dev/null-nothing", "--model", out / "model.npz")
+    assert p.returncode == 2 and "stable range" not in p.stderr and "cannot open link" in p.stderr, p.stderr
