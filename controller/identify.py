@@ -249,6 +249,35 @@ def output_error_fit(y, ok, u, dt, f0, z0):
 FIT_ROWS = 12000
 
 
+#: A mode must explain at least this share of the (per-sensor normalised) measured signal energy:
+#: a noise peak taken for a mode explains ~5e-5 of it, the weakest real mode of the steel
+#: cantilever ~2e-3 even from a sweep at a load of 15 on 2 cores (0.06 on a usable one). A spurious
+#: mode is worse than none: below 1/8 of the loop rate it is controlled, through a tiny input gain.
+MIN_CONTRIBUTION = 1e-3
+
+
+def prune(oe: "OutputError", om, ze, G, fit):
+    """Drop, one at a time, the mode whose removal costs the fit least, while that cost is below
+    :data:`MIN_CONTRIBUTION`; refine the others again after each drop."""
+    dropped = []
+    while len(om) > 1:
+        _, r = oe.solve(om, ze)
+        base, tot = np.sum(r**2), np.sum(oe.yn**2)
+        cost = []
+        for k in range(len(om)):
+            keep = np.arange(len(om)) != k
+            _, r2 = oe.solve(om[keep], ze[keep])
+            cost.append((np.sum(r2**2) - base) / tot)
+        k = int(np.argmin(cost))
+        if cost[k] >= MIN_CONTRIBUTION:
+            break
+        dropped.append({"frequency_hz": float(om[k] / (2 * np.pi)), "damping": float(ze[k]),
+                        "contribution": float(cost[k])})
+        keep = np.arange(len(om)) != k
+        om, ze, G, fit = oe.refine(om[keep] / (2 * np.pi), ze[keep], max_nfev=4 * int(keep.sum()) + 2)
+    return om, ze, G, fit, dropped
+
+
 def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> tuple[ModalModel, dict]:
     """The modal model of a sweep and its report (per mode: frequency, damping, fit quality)."""
     a = sw.arrays
@@ -275,6 +304,7 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
     f0 = np.where(np.isfinite(fl) & (np.abs(fl - peaks) < 0.02 * peaks), fl, peaks)
     z0 = np.where(np.isfinite(zl) & (zl > 0) & (zl < 0.3), zl, 0.01)
     oe, (om, ze, G, fit) = output_error_fit(a["y"], a["ok"], a["u_held"], dt, f0, z0)
+    om, ze, G, fit, dropped = prune(oe, om, ze, G, fit)
     om_raw, ze_raw = om.copy(), ze.copy()
     if not np.all(np.isfinite(om)) or fit <= 0:
         raise IdentifyError(f"the time-domain fit failed (fit {fit:.3f}): too much noise or too few samples")
@@ -317,9 +347,10 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
         num = np.sum(np.abs(H[sel] - Hm[sel]) ** 2)
         den = np.sum(np.abs(H[sel]) ** 2) + 1e-300
         j = pairs[i]
+        q = int(np.argmin(np.abs(peaks - fi)))  # the peak this mode grew from
         modes.append({"mode": i + 1, "frequency_hz": float(fi), "damping": float(ze[i]),
-                      "lscf_frequency_hz": float(fl[order[i]]) if np.isfinite(fl[order[i]]) else None,
-                      "lscf_damping": float(zl[order[i]]) if np.isfinite(zl[order[i]]) else None,
+                      "lscf_frequency_hz": float(fl[q]) if np.isfinite(fl[q]) else None,
+                      "lscf_damping": float(zl[q]) if np.isfinite(zl[q]) else None,
                       "frf_fit": float(1 - num / den), "rank_one": rank1[i],
                       "coherence": float(np.nanmedian(coh[sel])) if np.isfinite(coh[sel]).any() else None,
                       "fe_mode": None if j is None else j + 1,
@@ -327,7 +358,7 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
     report = {"rig": sw.meta["rig"], "sweep": sw.path, "frequencies_hz": model.frequencies_hz.tolist(),
               "damping": model.zeta.tolist(), "modes": modes, "time_fit": fit,
               "median_coherence_near_modes": coh_near, "median_coherence_band": coh_band,
-              "peaks_hz": peaks.tolist(), "band_hz": sw.meta["band_hz"]}
+              "peaks_hz": peaks.tolist(), "band_hz": sw.meta["band_hz"], "dropped_modes": dropped}
     model.meta["fit"] = {"time_fit": fit, "modes": modes}
     return model, report
 

@@ -115,3 +115,22 @@ def test_plan_never_exceeds_its_level_and_ramps():
         assert v[0].tolist() == [0.0, 0.0] and np.all(np.abs(v[-1]) < 1e-3 * 42)
         assert np.max(np.abs(v[:20])) < 0.02 * 42  # ramped in (raised cosine over 300 samples)
     assert 0 < MAX_CLAMP_FRACTION <= 0.5
+
+
+def test_modal_model_response_matches_python_control():
+    """ModalModel.frf (closed form per mode) against python-control's frequency response of the
+    same discrete state space (an independent evaluation of C (zI - A)^-1 B), and the continuous
+    one against control.ss of the continuous modal model."""
+    import control
+
+    m = ModalModel(2 * np.pi * np.array([150.0, 800.0, 1700.0]), [0.003, 0.01, 0.02],
+                   [[1.5, -0.2], [-3.0, 0.7], [0.4, 2.0]], np.array([[1e-6, 2e-7, -5e-7], [3e-6, -1e-6, 4e-7]]))
+    f = np.array([10.0, 149.0, 151.0, 640.0, 1700.0, 2400.0])
+    A, B, C = m.discrete(DT)
+    ref = control.ss(A, B, C, np.zeros((2, 2)), DT).frequency_response(2 * np.pi * f).complex  # (p, m, nf)
+    np.testing.assert_allclose(m.frf(f, DT), np.moveaxis(ref, 2, 0), rtol=1e-9, atol=1e-20)
+    n = 3
+    Ac = np.block([[np.zeros((n, n)), np.eye(n)], [-np.diag(m.omega**2), -np.diag(2 * m.zeta * m.omega)]])
+    refc = control.ss(Ac, np.vstack([np.zeros((n, 2)), m.Bv]), np.hstack([m.C, np.zeros((2, n))]),
+                      np.zeros((2, 2))).frequency_response(2 * np.pi * f).complex
+    np.testing.assert_allclose(m.frf(f), np.moveaxis(refc, 2, 0), rtol=1e-9, atol=1e-20)

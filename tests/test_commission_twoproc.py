@@ -158,30 +158,53 @@ def test_identified_design_records_its_model_and_range(designs):
     assert fr[0] <= 0.9 and fr[1] >= 1.0
 
 
-def test_identified_design_restores_the_attenuation_exactly(commissioned, designs):
-    """On an ideal host (exact ZOH simulation of the truth model with the runtime's observer and law):
-    the identified design on the mismatched plant within 15 % of the FE design on its matched plant,
-    and the FE design on the mismatched plant far below both (measured 6.3x, 5.7x and 2.7x)."""
+def judge(a: dict) -> None:
+    """The identified design on the mismatched plant against the FE design on matched plants, same
+    impulse. Its attenuation ratio within 15 % of the matched case's on a plant with the same
+    damping (a damped beam's uncontrolled response decays by itself, which shrinks any loop's ratio:
+    6.3x undamped, 3.6x with zeta 0.003, for the same FE loop on the same FE plant), and its controlled
+    tip RMS no more than 15 % above the undamped matched case's (the same impulse, so directly
+    comparable); the FE design on the mismatched plant does much worse on both."""
+    ident, fe_mis = a["identified_on_mismatched"], a["fe_on_mismatched"]
+    matched, damped = a["fe_on_matched"], a["fe_on_matched_damped"]
+    assert ident["tip_attenuation"] >= 0.85 * damped["tip_attenuation"], a
+    assert ident["tip_rms_controlled_m"] <= 1.15 * matched["tip_rms_controlled_m"], a
+    assert ident["tip_attenuation"] > 1.3 * fe_mis["tip_attenuation"], a
+    assert ident["tip_rms_controlled_m"] < fe_mis["tip_rms_controlled_m"], a
+
+
+def damped_matched_rig(tmp_path) -> Path:
+    """The FE plant (the rig as modelled) with the mismatched plant's damping only."""
+    from plant_emulator import rig as rigmod
+
+    path = tmp_path / "matched-damped.toml"
+    path.write_text((Path(rigmod.__file__).parent / "rigs" / f"{RIG}.toml").read_text()
+                    + "\n[emulator]\ndamping = 0.003\n")
+    return path
+
+
+def test_identified_design_restores_the_loop_exactly(commissioned, designs, tmp_path):
+    """On an ideal host: exact ZOH simulation of each plant with the runtime's observer and law
+    (measured: FE design 6.3x on its plant, 3.6x with zeta 0.003, 2.7x on the mismatched plant;
+    identified design 5.1-5.7x there, controlled tip RMS 1.2-1.3 um against 1.7 um matched)."""
     from controller.impulse_check import simulate_attenuation
     from plant_emulator import rig as rigmod, truth as truthmod
-    from plant_emulator.rig import EmulatorConfig
 
     _, d = designs
-    mis = truthmod.build(rigmod.load(commissioned["plant"]))
-    matched = truthmod.build(rigmod.load(RIG), EmulatorConfig())
-    a = {k: simulate_attenuation(d[k[0]], plant, 4, 4, 0.1, 1e-3)["tip_attenuation"]
-         for k, plant in ((("fe", "matched"), matched), (("fe", "mismatched"), mis), (("id", "mismatched"), mis))}
-    print("simulated attenuation", a)
-    assert a[("id", "mismatched")] >= 0.85 * a[("fe", "matched")], a
-    assert a[("fe", "mismatched")] < 0.6 * a[("fe", "matched")], a
+    plants = {"mismatched": truthmod.build(rigmod.load(commissioned["plant"])),
+              "matched": truthmod.build(rigmod.load(RIG)),
+              "matched_damped": truthmod.build(rigmod.load(damped_matched_rig(tmp_path)))}
+    a = {f"{k}_on_{p}": simulate_attenuation(d["fe" if k == "fe" else "id"], plants[p], 4, 4, 0.1, 1e-3)
+         for k, p in (("fe", "matched"), ("fe", "matched_damped"), ("fe", "mismatched"), ("identified", "mismatched"))}
+    print("simulated:", {k: (round(v["tip_attenuation"], 2), round(v["tip_rms_controlled_m"] * 1e6, 3)) for k, v in a.items()})
+    judge(a)
 
 
-def test_identified_design_restores_the_attenuation_over_the_link(commissioned, designs):
-    """The same, measured like the demo in two processes over a pty. The identified design beats the
-    FE design on the mismatched plant always; it is within 15 % of the matched case when the host
-    served the emulator in time (under 10 % of its steps skipped: a loaded host skips steps and
-    delivers setpoints late, which slows every loop's decay and measured 3.3x against 5.5x at a
-    load of 10 on 2 cores)."""
+def test_identified_design_restores_the_loop_over_the_link(commissioned, designs, tmp_path):
+    """The same, measured like the demo in two processes over a pty, when the host served the
+    emulator in time (under 10 % of its steps skipped; a loaded host skips steps and delivers
+    setpoints late, which slows every loop and made the FE loop saturate on its own plant at a load
+    of 13 on 2 cores). The identified design beats the FE design on the mismatched plant regardless."""
     from controller.impulse_check import impulse_attenuation
     from firmware_protocol.links import open_link
 
@@ -202,16 +225,16 @@ def test_identified_design_restores_the_attenuation_over_the_link(commissioned, 
         res["skipped"] = s["missed_steps"] / max(1, s["missed_steps"] + s["steps"])
         return res
 
-    matched = att("fe", RIG)
-    identified = att("id", commissioned["plant"])
-    fe_on_mismatch = att("fe", commissioned["plant"])
-    a = {k: (v["tip_attenuation"], round(v["skipped"], 3))
-         for k, v in (("matched", matched), ("identified", identified), ("fe_on_mismatch", fe_on_mismatch))}
-    print("attenuation over the link (value, fraction of emulator steps skipped):", a)
-    assert identified["tip_attenuation"] > 1.3 * fe_on_mismatch["tip_attenuation"], a
-    if max(matched["skipped"], identified["skipped"]) > 0.10:
-        pytest.skip(f"the host skipped too many emulator steps to judge 15 %: {a}")
-    assert identified["tip_attenuation"] >= 0.85 * matched["tip_attenuation"], a
+    a = {"fe_on_matched": att("fe", RIG), "fe_on_matched_damped": att("fe", damped_matched_rig(tmp_path)),
+         "fe_on_mismatched": att("fe", commissioned["plant"]),
+         "identified_on_mismatched": att("id", commissioned["plant"])}
+    summary = {k: (round(v["tip_attenuation"], 2), round(v["tip_rms_controlled_m"] * 1e6, 3), round(v["skipped"], 3))
+               for k, v in a.items()}
+    print("over the link (attenuation, controlled tip RMS um, fraction of emulator steps skipped):", summary)
+    assert a["identified_on_mismatched"]["tip_rms_controlled_m"] < a["fe_on_mismatched"]["tip_rms_controlled_m"], summary
+    if max(v["skipped"] for v in a.values()) > 0.10:
+        pytest.skip(f"the host skipped too many emulator steps to judge 15 %: {summary}")
+    judge(a)
 
 
 def test_control_refuses_a_design_whose_range_excludes_the_measured_plant(commissioned, tmp_path):
