@@ -134,3 +134,21 @@ def test_modal_model_response_matches_python_control():
     refc = control.ss(Ac, np.vstack([np.zeros((n, 2)), m.Bv]), np.hstack([m.C, np.zeros((2, n))]),
                       np.zeros((2, 2))).frequency_response(2 * np.pi * f).complex
     np.testing.assert_allclose(m.frf(f), np.moveaxis(refc, 2, 0), rtol=1e-9, atol=1e-20)
+
+
+def test_known_force_psd_is_the_emulators_random_force():
+    """The force-to-sensor magnitude of `sweep --control on` divides the readings' PSD by the
+    emulator's RANDOM force PSD, computed, not measured: check it against the Welch PSD of the
+    emulator's own source over 100 s (400 segments of 0.5 s: 5 % standard error per line, so 15 %
+    on the median over the band's lines is far outside chance)."""
+    from plant_emulator.excitation import Random
+
+    src = Random(1, 0.05, 0.0, float("inf"), 800.0, DT, seed=4)
+    x = np.array([src.force(k * DT, DT) for k in range(500_000)])
+    f, S, used = frfmod.output_psd(x[:, None], np.ones(len(x), bool), 2500, DT)
+    ref = frfmod.random_force_psd(f, 0.05, 800.0, DT)
+    band = (f > 20) & (f < 700)
+    ratio = S[band, 0] / ref[band]
+    assert abs(np.median(ratio) - 1) < 0.03, np.median(ratio)
+    assert np.all(np.abs(ratio - 1) < 0.3)
+    assert np.sqrt(np.sum(S[:, 0]) * (f[1] - f[0])) == pytest.approx(0.05, rel=0.03)  # the RMS is the amplitude
