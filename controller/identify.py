@@ -301,6 +301,7 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
                             "lost samples; raise --level, lengthen --duration, or check the link")
     fl, zl = lscf_poles(f, H, peaks)
     fl = np.where(fl > 0, fl, np.nan)
+    zl = np.where(np.isfinite(fl), zl, np.nan)
     f0 = np.where(np.isfinite(fl) & (np.abs(fl - peaks) < 0.02 * peaks), fl, peaks)
     z0 = np.where(np.isfinite(zl) & (zl > 0) & (zl < 0.3), zl, 0.01)
     oe, (om, ze, G, fit) = output_error_fit(a["y"], a["ok"], a["u_held"], dt, f0, z0)
