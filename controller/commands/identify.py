@@ -77,6 +77,12 @@ def run(args) -> int:
         coh = f"{md['coherence']:.3f}" if md["coherence"] is not None else "-"
         print(f"  {md['mode']:>4d}  {md['frequency_hz']:8.2f}  {md['damping']:.5f}  {fe_txt}  "
               f"{md['frf_fit']:7.3f}  {coh:>9}  {lscf:>11}")
+    for dm in rep.get("dropped_modes", []):
+        print(f"  dropped a peak at {dm['frequency_hz']:.1f} Hz: it explains {dm['contribution']:.1e} of the signal (noise)")
+    if rep["time_fit"] < 0.9:
+        print(f"  warning: the modes explain {rep['time_fit']:.2f} of the measured signal (a clean sweep: > 0.99); "
+              "samples lost or setpoints late on the link add an input error the fit cannot see, which biases "
+              "the damping (frequencies stay within 0.1 %): sweep again on a quieter host or link")
     for k in ("plot", "csv", "rrd"):
         if k in rep:
             print(f"  {k}: {rep[k]}")
