@@ -136,23 +136,29 @@ def estimate(plan, u: np.ndarray, y: np.ndarray, ok: np.ndarray) -> FRF:
 
 
 def output_psd(y: np.ndarray, ok: np.ndarray, nperseg: int, dt: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """One-sided PSD (nf, p) [unit^2/Hz] of the readings by Welch (Hann, 50 % overlap), segments
-    with a missed sample dropped. Returns ``(f, S, segments used)``."""
+    """One-sided PSD (nf, p) [unit^2/Hz] of the readings by Welch (Hann, 50 % overlap). Missed
+    samples are masked out of each segment (zero weight, never filled) and the segment's scale is
+    the window energy over the samples it kept, so the level stays right; the mask's own spectrum
+    spreads a little power between lines (a magnitude-only estimate, where that is acceptable).
+    Segments keeping under half their samples are dropped. Returns ``(f, S, segments used)``."""
     from scipy.signal import get_window
 
     w = get_window("hann", nperseg)
-    scale = 2.0 * dt / np.sum(w**2)
     S = np.zeros((nperseg // 2 + 1, y.shape[1]))
     used = 0
     for s0 in range(0, len(y) - nperseg + 1, nperseg // 2):
         sl = slice(s0, s0 + nperseg)
-        if not np.all(ok[sl]):
+        m = ok[sl]
+        if m.mean() < 0.5:
             continue
-        Y = np.fft.rfft((y[sl] - y[sl].mean(axis=0)) * w[:, None], axis=0)
-        S += scale * np.abs(Y) ** 2
+        seg = np.where(m[:, None], np.nan_to_num(y[sl]), 0.0)
+        seg = np.where(m[:, None], seg - seg[m].mean(axis=0), 0.0)
+        wm = w * m
+        Y = np.fft.rfft(seg * wm[:, None], axis=0)
+        S += (2.0 * dt / np.sum(wm**2)) * np.abs(Y) ** 2
         used += 1
     if used == 0:
-        raise ValueError("no segment without a missed sample")
+        raise ValueError("no segment kept half of its samples: the link lost too many")
     S /= used
     S[0] /= 2
     return np.fft.rfftfreq(nperseg, dt), S, used

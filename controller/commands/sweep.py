@@ -140,12 +140,15 @@ def run(args) -> int:
             for name, law in (("force_open", False), ("force_closed", True)):
                 c = SweepController(d, link, np.zeros((n, d.n_outputs)), runtime.Options(control=law), law=law)
                 c.connect()
-
-                def shake(c=c):
-                    c.command(CommandCode.RANDOM, node=ex["node"], amplitude=args.force_level, frequency=cutoff,
-                              duration=min(65.0, args.force_duration + 1.0))
-
-                r = c.run(stop=lambda c=c: c.done or bool(stopping), on_start=shake)
+                # The force starts before arming, and the loop only once samples flow again: the
+                # emulator builds its noise filter on the first RANDOM (scipy import and design), a
+                # stall longer than the loop's first-sample wait.
+                c.command(CommandCode.RANDOM, node=ex["node"], amplitude=args.force_level, frequency=cutoff,
+                          duration=min(65.0, args.force_duration + 3.0))
+                if not wait_for_samples(link, 5.0):
+                    runs[name] = (c, "link_loss")
+                    break
+                r = c.run(stop=lambda c=c: c.done or bool(stopping))
                 try:
                     c.command(CommandCode.STOP_EXCITATION)
                 except Exception:
@@ -184,7 +187,11 @@ def run(args) -> int:
         for name in ("force_open", "force_closed"):
             r = runs[name][0].record()
             skip = int(round(0.5 / d.dt))  # the force and the loop's transient settle
-            f, S, used = frfmod.output_psd(r["y"][skip:], r["ok"][skip:], nper, d.dt)
+            try:
+                f, S, used = frfmod.output_psd(r["y"][skip:], r["ok"][skip:], nper, d.dt)
+            except ValueError as exc:
+                print(f"piezohil sweep: {name}: {exc}; nothing written", file=sys.stderr)
+                return 3
             if Sff is None:
                 Sff = frfmod.random_force_psd(f, args.force_level, plan.band[1], 1.0 / hs.rate_hz)
             sel = (f >= plan.band[0]) & (f <= plan.band[1])
@@ -205,6 +212,26 @@ def run(args) -> int:
     else:
         print("\n".join(describe(out)))
     return 0
+
+
+def wait_for_samples(link, timeout: float, run: float = 0.2) -> bool:
+    """Drain the link until samples have come without a gap of a tenth of ``run`` for ``run`` s."""
+    import time
+
+    from firmware_protocol.messages import Sample
+
+    end = time.monotonic() + timeout
+    since = None
+    while time.monotonic() < end:
+        m = link.recv(run / 10)
+        now = time.monotonic()
+        if isinstance(m, Sample):
+            since = since or now
+            if now - since >= run:
+                return True
+        elif m is None:
+            since = None
+    return False
 
 
 def summary(d, plan, est, rec, ctl, hs) -> dict:
