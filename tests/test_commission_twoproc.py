@@ -92,11 +92,15 @@ def test_sweep_stays_within_its_level(commissioned):
 
 def test_identified_modes_match_the_truth_model(commissioned):
     """Against the emulator's truth (not the FE model, which is 9-72 % off): every identified mode
-    within 1 % of a truth mode's frequency and, when the host served the plant in time, within 25 %
-    of its damping ratio. A host that skips many emulator steps also delivers setpoints late at
-    random, an input error the fit cannot see: its time-domain fit then drops (0.46 at 60 % skipped
-    steps, where mode 1's damping came out 41 % low), and only the frequencies are judged."""
+    within 1 % of a truth mode's frequency (or of the alias of one above the Nyquist frequency) and,
+    when the host served the plant in time (under 10 % of the samples missed), within 25 % of its
+    damping ratio. A host that skips many emulator steps also delivers setpoints late at random, an
+    input error the fit cannot see: with 60-65 % of the samples missed (a load of 10-17 on 2 cores)
+    the damping came out within 10 % in three sweeps and 41 % low on mode 1 in one; the frequencies
+    always within 0.1 %."""
     rep = commissioned["identify"]
+    sw = commissioned["sweep"]
+    in_time = sw["missed_samples"] < 0.1 * sw["samples"]
     tm = truth_model(commissioned["plant"])
     f_t, z_t = sampled_poles(tm, commissioned["sweep"]["rate_hz"])
     visible = z_t < 0.05  # an alias with more damping than that makes no resonance to find
@@ -106,14 +110,15 @@ def test_identified_modes_match_the_truth_model(commissioned):
     for f, z in zip(rep["frequencies_hz"], rep["damping"]):
         j = int(np.argmin(np.abs(f_t - f)))
         assert abs(f / f_t[j] - 1) < 0.01, (f, f_t[j])
-        if rep["time_fit"] >= 0.9 and j < 3:
+        if in_time and j < 3:
             assert abs(z / z_t[j] - 1) < 0.25, (f, z, z_t[j])
     # The three modes of the truth model below the Nyquist frequency are all found (aliases of
     # higher ones may be found too: they are the sampled plant's modes as much as these).
     for ft in tm.frequencies_hz[:3]:
         assert min(abs(np.array(rep["frequencies_hz"]) / ft - 1)) < 0.01
-    if rep["time_fit"] < 0.9:
-        pytest.skip(f"damping not judged: the loaded host degraded the sweep (time-domain fit {rep['time_fit']:.2f})")
+    if not in_time:
+        pytest.skip(f"damping not judged: the host missed {sw['missed_samples']} of {sw['samples']} samples "
+                    f"(damping {rep['damping']}, truth {z_t[:3].tolist()})")
 
 
 def test_bode_figure_and_csv(commissioned):
