@@ -55,11 +55,11 @@ def simulated_sweep(truth, d, loss: float, seed: int = 0):
     sent[0] = True
     u = held_voltages(v, got, sent)
     A, B, C = truth.discrete(d.dt)
-    _, y, _ = signal.dlsim(signal.StateSpace(A, B, C, np.zeros((C.shape[0], 1)), dt=d.dt), u)
+    _, y, _ = signal.dlsim(signal.StateSpace(A, B, C, np.zeros((C.shape[0], B.shape[1])), dt=d.dt), u)
     y = y + rng.standard_normal(y.shape) * np.array([1e-8, 1e-8, 1e-8, 5e-8])
     y[~got] = np.nan
     est = frfmod.estimate(plan, v, y, got)
-    meta = {"format": "piezohil-sweep", "rig": RIG, "dt": d.dt, "rate_hz": 1 / d.dt, "band_hz": list(plan.band),
+    meta = {"format": "piezohil-sweep", "rig": d.meta["rig"], "dt": d.dt, "rate_hz": 1 / d.dt, "band_hz": list(plan.band),
             "segments": est.segments, "sensor_kinds": d.meta["sensor_kinds"], "sensor_places": d.meta["sensor_places"],
             "actuator_elements": d.meta["actuator_elements"]}
     return Sweep("simulated.npz", meta, {"f": est.f, "H": est.H, "coherence": est.coherence, "y": y, "ok": got,
@@ -85,6 +85,31 @@ def test_identify_a_simulated_sweep(truth, fe_design, loss):
     for k in range(3):
         np.testing.assert_allclose(model.C[:, k] * model.Bv[k, 0], truth.C[:, k] * truth.Bv[k, 0],
                                    rtol=0.02, atol=0.02 * np.abs(truth.C[:, k] * truth.Bv[k, 0]).max())
+
+
+def test_identify_two_actuators_driven_in_turn():
+    """Two actuators (elements 1 and 3), each driven in its own block: the truth's modes below the
+    Nyquist frequency (92.0, 770.8, 1883.4 Hz) to 1e-4, the alias of its 8541 Hz mode at 1459 Hz
+    (damping 0.003 x 8541 / 1459 = 0.0176 as the sampled loop sees it), every mode's 4 x 2 gain
+    matrix nearly rank one (a real normal mode: > 0.95 of its energy in the first singular value),
+    and a stable design from the model."""
+    from controller import runtime_design as rd
+    from controller.identify import identify
+    from controller.modal_model import fe_model, from_truth
+    from plant_emulator import rig as rigmod, truth as truthmod
+    from plant_emulator.rig import EmulatorConfig
+
+    r = rigmod.load("steel-cantilever-two")
+    d = rd.build(r)
+    tr = from_truth(truthmod.build(r, EmulatorConfig(**MIS)), r, {"kind": "truth"})
+    model, rep = identify(simulated_sweep(tr, d, 0.2), None, fe_model(r))
+    f = model.frequencies_hz
+    for ft in tr.frequencies_hz[:3]:
+        assert np.min(np.abs(f / ft - 1)) < 1e-4, (f, ft)
+    alias = 10000 - tr.frequencies_hz[4]  # 8541 Hz seen at 5 kHz; weak, so 1 % (measured 0.24 %)
+    assert np.min(np.abs(f / alias - 1)) < 1e-2, (f, alias)
+    assert all(m["rank_one"] > 0.95 for m in rep["modes"]), rep["modes"]
+    assert rd.build(r, model=model).meta["stability"]["design"]["stable"]
 
 
 def test_design_from_a_model_equals_the_fe_design_for_the_fe_model(fe_design):
