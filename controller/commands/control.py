@@ -80,8 +80,8 @@ def robust_range_problem(d, model_path: str | None) -> str | None:
     except ModelFileError as exc:
         raise UsageError(str(exc)) from None
     rob = d.meta.get("robustness")
-    if not isinstance(rob, dict):
-        return "the design has no robustness report (make it with this piezohil's `design`) to check --model against"
+    if not isinstance(rob, dict):  # designed on the spot, or an older file: compute it (needs scipy)
+        rob = robustness.analyse(d)
     why = robustness.check_against(rob, d.meta, robustness.design_plant(d), mm)
     return f"the plant's model {model_path} is outside the design's stable range: {why}" if why else None
 
