@@ -58,6 +58,9 @@ def _load_model(path: str, rig):
         raise UsageError(str(exc)) from None
     if mm.meta.get("rig") not in (None, rig.name):
         raise UsageError(f"{path}: the model is of rig {mm.meta['rig']!r}, not {rig.name!r}")
+    kinds = [s.kind for s in rig.sensors]
+    if mm.meta.get("sensor_kinds") not in (None, kinds):
+        raise UsageError(f"{path}: the model's sensors {mm.meta['sensor_kinds']} are not the rig's {kinds}")
     mm.source = {**mm.source, "file": str(path)}
     return mm
 
