@@ -67,12 +67,21 @@ def commissioned(tmp_path_factory):
 
     plant = out / "mismatched.toml"
     plant.write_text((Path(rigmod.__file__).parent / "rigs" / f"{RIG}.toml").read_text() + MISMATCH)
-    emu = Emulator(plant)
-    try:
-        sw = cli("sweep", RIG, "--link", emu.url, "--json", "-o", out / "sweep.npz")
-    finally:
-        summary = emu.stop()
-    assert sw.returncode == 0, sw.stderr + sw.stdout
+    faults = []
+    for _ in range(3):
+        emu = Emulator(plant)
+        try:
+            sw = cli("sweep", RIG, "--link", emu.url, "--json", "-o", out / "sweep.npz")
+        finally:
+            summary = emu.stop()
+        if sw.returncode != 3:
+            break
+        # A host that stalls the controller past the amplifier's watchdog (0.2 s) ends the sweep on a
+        # fault, exit 3, nothing written: the safety path working. Such a stall is the host's, so try
+        # again (twice at most), and fail if it never runs through.
+        assert summary["max_abs_voltage_v"] <= 0.5 * summary["clamp_v"][0]
+        faults.append(sw.stderr.strip())
+    assert sw.returncode == 0, f"{sw.stderr}{sw.stdout} (earlier faults: {faults})"
     ident = cli("identify", out / "sweep.npz", "--rig", RIG, "--json", "-o", out / "model.npz",
                 "--plot", out / "bode.png", "--csv", out / "bode.csv")
     assert ident.returncode == 0, ident.stderr + ident.stdout
