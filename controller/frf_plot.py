@@ -18,7 +18,12 @@ def identify_curves(sw, model, fe=None) -> list[dict]:
     f = sw.arrays["f"]
     dt = sw.dt
     curves = [{"label": "measured (H1)", "f": f, "H": sw.arrays["H"], "style": {"color": "0.55", "lw": 0.6}}]
-    curves.append({"label": "identified model", "f": f, "H": model.frf(f, dt), "style": {"color": "tab:blue", "lw": 1.1}})
+    Hm = model.frf(f, dt)
+    res = model.meta.get("static_residual")
+    if res is not None:  # the fitted quasi-static term of the modes outside the band, held one sample
+        Hm = Hm + np.asarray(res, float)[None] * np.exp(-2j * np.pi * f * dt)[:, None, None]
+    curves.append({"label": "identified model" + (" + residual" if res is not None else ""), "f": f, "H": Hm,
+                   "style": {"color": "tab:blue", "lw": 1.1}})
     if fe is not None:
         curves.append({"label": "FE model", "f": f, "H": fe.frf(f, dt),
                        "style": {"color": "tab:red", "lw": 0.9, "ls": "--"}})

@@ -361,6 +361,9 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
               "median_coherence_near_modes": coh_near, "median_coherence_band": coh_band,
               "peaks_hz": peaks.tolist(), "band_hz": sw.meta["band_hz"], "dropped_modes": dropped}
     model.meta["fit"] = {"time_fit": fit, "modes": modes}
+    # The fitted quasi-static term of the modes outside the band (p x m, reading per volt, held one
+    # sample): not part of the modal model (the observer does not model it), kept for the figures.
+    model.meta["static_residual"] = (G[2 * n * m: 2 * n * m + m] * oe.scale[None, :]).T.tolist()
     return model, report
 
 
