@@ -313,12 +313,17 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
     om, ze = om[order], ze[order]
     n, m, p = len(om), oe.u.shape[1], oe.y.shape[1]
     num = (G[: 2 * n * m] * oe.scale[None, :]).reshape(n, 2, m, p)  # mode, numerator coefficient, actuator, sensor
-    gains = np.zeros((n, m, p))
-    for i in range(n):  # the modal gain: the free numerator projected on the exact ZOH one
-        b, _ = zoh_filter(om_raw[i], ze_raw[i], dt)
-        bz = b[1:]
-        gains[i] = np.einsum("c,cap->ap", bz, num[i]) / (bz @ bz)
-    gains = gains[order]
+    gains, late, tilt = modal_gains(num, om_raw, ze_raw, dt)
+    if late > 0:
+        # Keep the lateness only if the real-gain model it gives fits the samples better than the
+        # plain one does (a phase from an unmodelled alias can also look like lateness).
+        g0, _, t0 = modal_gains(num, om_raw, ze_raw, dt, late=0.0)
+        fixed = G[2 * n * m:] * oe.scale[None, :]
+        u = np.asarray(a["u_held"], float)
+        if (real_gain_residual(a["y"], a["ok"], u, dt, om_raw, ze_raw, gains, fixed, late)
+                >= real_gain_residual(a["y"], a["ok"], u, dt, om_raw, ze_raw, g0, fixed, 0.0)):
+            gains, late, tilt = g0, 0.0, t0
+    gains, tilt = gains[order], tilt[order]
     Bv = np.zeros((n, m))
     C = np.zeros((p, n))
     rank1 = []
@@ -352,19 +357,84 @@ def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> t
         modes.append({"mode": i + 1, "frequency_hz": float(fi), "damping": float(ze[i]),
                       "lscf_frequency_hz": float(fl[q]) if np.isfinite(fl[q]) else None,
                       "lscf_damping": float(zl[q]) if np.isfinite(zl[q]) else None,
-                      "frf_fit": float(1 - num / den), "rank_one": rank1[i],
+                      "frf_fit": float(1 - num / den), "rank_one": rank1[i], "phase_tilt_deg": float(tilt[i]),
                       "coherence": float(np.nanmedian(coh[sel])) if np.isfinite(coh[sel]).any() else None,
                       "fe_mode": None if j is None else j + 1,
                       "fe_frequency_hz": None if j is None else float(fe.omega[j] / (2 * np.pi))})
     report = {"rig": sw.meta["rig"], "sweep": sw.path, "frequencies_hz": model.frequencies_hz.tolist(),
               "damping": model.zeta.tolist(), "modes": modes, "time_fit": fit,
               "median_coherence_near_modes": coh_near, "median_coherence_band": coh_band,
-              "peaks_hz": peaks.tolist(), "band_hz": sw.meta["band_hz"], "dropped_modes": dropped}
+              "peaks_hz": peaks.tolist(), "band_hz": sw.meta["band_hz"], "dropped_modes": dropped,
+              "late_setpoints": late}
     model.meta["fit"] = {"time_fit": fit, "modes": modes}
     # The fitted quasi-static term of the modes outside the band (p x m, reading per volt, held one
     # sample): not part of the modal model (the observer does not model it), kept for the figures.
     model.meta["static_residual"] = (G[2 * n * m: 2 * n * m + m] * oe.scale[None, :]).T.tolist()
     return model, report
+
+
+def real_gain_residual(y, ok, u, dt, omega, zeta, gains, fixed, late: float) -> float:
+    """Sum of squared residuals (per-sensor normalised) of the real-gain modal model: each mode's
+    exact ZOH response to ``(1 - late) u_k + late u_k-1`` times its gains, plus the fitted static
+    term and offset ``fixed`` ((m + 1), p)."""
+    from scipy.signal import lfilter
+
+    u_eff = (1 - late) * u + late * np.vstack([u[:1], u[:-1]])
+    pred = np.zeros((len(u), gains.shape[2]))
+    for i in range(len(omega)):
+        b, a_ = zoh_filter(omega[i], zeta[i], dt)
+        pred += lfilter(b, a_, u_eff, axis=0) @ gains[i]
+    m = u.shape[1]
+    pred += np.vstack([np.zeros((1, m)), u[:-1]]) @ fixed[:m] + fixed[m]
+    res = (np.asarray(y, float) - pred)[ok]
+    return float(np.sum((res / (np.sqrt(np.mean(np.asarray(y, float)[ok] ** 2, axis=0)) + 1e-300)) ** 2))
+
+
+def modal_gains(num: np.ndarray, omega, zeta, dt: float, late: float | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Real modal gains (n, m, p) from the fitted free numerators ``num`` (n, 2, m, p), the share
+    of setpoints that reached the amplifier a sample late, and each mode's residual phase [deg].
+
+    At each mode's resonance ``z_k = exp(j w_k dt)`` the fitted numerator over the exact ZOH one is
+    ``r = g F(z_k)``: ``g`` the real modal gain and ``F(z) = 1 - a + a z^-1`` the mean effect of a
+    fraction ``a`` of setpoints applied one sample late (a loaded host: the record holds the voltage
+    the amplifier should have held). ``a`` is one number for the whole sweep, fitted to the phases of
+    every mode and pair (weighted by ``|r|^2``); then ``g = Re(r / F)``. Without this the gain of a
+    high mode shrinks and flips sign as ``a`` grows (1683 Hz is 121 deg per sample at 5 kHz)."""
+    from scipy.optimize import minimize_scalar
+
+    n = len(omega)
+    r = np.zeros(num.shape[:1] + num.shape[2:], complex)  # (n, m, p)
+    zk = np.exp(1j * np.asarray(omega) * np.sqrt(1 - np.asarray(zeta) ** 2) * dt)
+    for i in range(n):
+        b, _ = zoh_filter(omega[i], zeta[i], dt)
+        nz = b[1] / zk[i] + b[2] / zk[i] ** 2
+        r[i] = (num[i, 0] / zk[i] + num[i, 1] / zk[i] ** 2) / nz
+    # Each mode weighs the same; within a mode, its pairs by |r|^2.
+    w = np.abs(r) ** 2 / np.maximum(np.sum(np.abs(r) ** 2, axis=(1, 2), keepdims=True), 1e-300)
+
+    def F(a):
+        return (1 - a + a / zk)[:, None, None]
+
+    def tilts(q):
+        t = np.degrees(np.abs(np.arctan(np.tan(np.angle(q)))))  # folded to [0, 90]
+        return np.sum(w * t, axis=(1, 2))
+
+    use = np.ones(n, bool)
+    if late is not None:
+        return (r / F(late)).real, late, tilts(r / F(late))
+    while True:
+        def cost(a):
+            return float(np.sum((w * np.sin(np.angle(r / F(a))) ** 2)[use]))
+
+        a = float(minimize_scalar(cost, bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-4}).x)
+        mode_tilt = tilts(r / F(a))
+        # A mode whose phase no lateness explains (the alias of a mode above the Nyquist frequency
+        # has another numerator than a ZOH mode at its alias) must not set the lateness of the others.
+        worst = int(np.argmax(np.where(use, mode_tilt, -1.0)))
+        if use.sum() <= 2 or mode_tilt[worst] <= 20.0:
+            break
+        use[worst] = False
+    return (r / F(a)).real, a, mode_tilt
 
 
 def pair_with(omega: np.ndarray, C: np.ndarray, fe: ModalModel) -> list[int | None]:

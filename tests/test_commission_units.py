@@ -36,7 +36,7 @@ def truth():
     return from_truth(truthmod.build(r, EmulatorConfig(**MIS)), r, {"kind": "truth"})
 
 
-def simulated_sweep(truth, d, loss: float, seed: int = 0):
+def simulated_sweep(truth, d, loss: float, seed: int = 0, late: float = 0.0):
     """A sweep record as `piezohil sweep` writes it, from an exact ZOH simulation of ``truth``, with
     a fraction ``loss`` of the samples lost (the emulator skipped those steps, holding the voltage)
     and the rig's sensor noise."""
@@ -54,8 +54,12 @@ def simulated_sweep(truth, d, loss: float, seed: int = 0):
     sent = np.roll(got, 1)  # the reply to each sample that came
     sent[0] = True
     u = held_voltages(v, got, sent)
+    ua = u.copy()  # what the amplifier applied: a share ``late`` of the setpoints one sample late
+    lt = rng.random(len(u)) < late
+    lt[0] = False
+    ua[lt] = u[np.flatnonzero(lt) - 1]
     A, B, C = truth.discrete(d.dt)
-    _, y, _ = signal.dlsim(signal.StateSpace(A, B, C, np.zeros((C.shape[0], B.shape[1])), dt=d.dt), u)
+    _, y, _ = signal.dlsim(signal.StateSpace(A, B, C, np.zeros((C.shape[0], B.shape[1])), dt=d.dt), ua)
     y = y + rng.standard_normal(y.shape) * np.array([1e-8, 1e-8, 1e-8, 5e-8])
     y[~got] = np.nan
     est = frfmod.estimate(plan, v, y, got)
@@ -85,6 +89,26 @@ def test_identify_a_simulated_sweep(truth, fe_design, loss):
     for k in range(3):
         np.testing.assert_allclose(model.C[:, k] * model.Bv[k, 0], truth.C[:, k] * truth.Bv[k, 0],
                                    rtol=0.02, atol=0.02 * np.abs(truth.C[:, k] * truth.Bv[k, 0]).max())
+
+
+def test_identify_sees_late_setpoints(truth, fe_design):
+    """Half the setpoints applied a sample late (a loaded host) while the record says they were on
+    time: the identification estimates that share (0.5 +- 0.05) and gives the modal gains C Bv to
+    15 % (the plain projection gave mode 3 at 0.2 of its gain, and flipped its sign at 0.7 late)."""
+    from controller.identify import identify
+    from controller.modal_model import fe_model
+    from controller import sweep as swmod
+    from plant_emulator import rig as rigmod
+
+    sw = simulated_sweep(truth, fe_design, 0.3, late=0.5)
+    model, rep = identify(sw, None, fe_model(rigmod.load(RIG)))
+    assert abs(rep["late_setpoints"] - 0.5) < 0.05, rep["late_setpoints"]
+    np.testing.assert_allclose(model.frequencies_hz, truth.frequencies_hz[:3], rtol=1e-3)
+    for k in range(3):
+        ref = truth.C[:, k] * truth.Bv[k, 0]
+        got = model.C[:, k] * model.Bv[k, 0]
+        i = int(np.argmax(np.abs(ref)))
+        assert abs(got[i] / ref[i] - 1) < 0.15, (k, got[i] / ref[i])
 
 
 def test_identify_two_actuators_driven_in_turn():
