@@ -242,11 +242,11 @@ def output_error_fit(y, ok, u, dt, f0, z0):
     stride = max(1, int(np.ceil(np.sum(ok) / FIT_ROWS)))
     om, ze, _, _ = OutputError(y, ok, u, dt, stride).refine(f0, z0)
     full = OutputError(y, ok, u, dt)
-    return full, full.refine(om / (2 * np.pi), ze, max_nfev=4 * len(om) + 2)
+    return full, full.refine(om / (2 * np.pi), ze, max_nfev=2 * len(om) + 2)
 
 
 #: Samples the iterations of the time-domain fit use (every k-th measured one).
-FIT_ROWS = 12000
+FIT_ROWS = 6000
 
 
 #: A mode must explain at least this share of the (per-sensor normalised) measured signal energy:
@@ -279,7 +279,23 @@ def prune(oe: "OutputError", om, ze, G, fit):
 
 
 def identify(sw: Sweep, k: int | None = None, fe: ModalModel | None = None) -> tuple[ModalModel, dict]:
-    """The modal model of a sweep and its report (per mode: frequency, damping, fit quality)."""
+    """The modal model of a sweep and its report (per mode: frequency, damping, fit quality).
+
+    BLAS runs on one thread here: the fit's products are tall and thin, where a second thread only
+    spins (measured 2.8 s of CPU on one thread against 9.5 s CPU, 5.6 s wall, on two)."""
+    import contextlib
+
+    try:
+        from threadpoolctl import threadpool_limits
+
+        limit = threadpool_limits(limits=1)
+    except Exception:  # optional: without it BLAS keeps its default threads
+        limit = contextlib.nullcontext()
+    with limit:
+        return _identify(sw, k, fe)
+
+
+def _identify(sw: Sweep, k: int | None, fe: ModalModel | None) -> tuple[ModalModel, dict]:
     a = sw.arrays
     f, H, coh = a["f"], a["H"], a["coherence"]
     dt = sw.dt
