@@ -261,3 +261,29 @@ def test_control_refuses_a_design_whose_range_excludes_the_measured_plant(commis
     assert p.returncode == 0, p.stderr
     p = cli("control", tmp_path / "id.npz", "--link", "serial:///dev/null-nothing", "--model", out / "model.npz")
     assert p.returncode == 2 and "stable range" not in p.stderr and "cannot open link" in p.stderr, p.stderr
+
+
+def test_sweep_with_the_loop_closed(commissioned, designs, tmp_path):
+    """`sweep --control on` with the identified design: the emulator's random tip force with the loop
+    open, then closed; the closed loop's tip response is far smaller (measured 15.6 -> 3.2 um RMS, 0.2)
+    and its force-to-tip magnitude at the first mode far lower (about 25 dB). A host stall past the
+    amplifier's watchdog ends a run on a fault (exit 3): retried twice."""
+    paths, _ = designs
+    for _ in range(3):
+        emu = Emulator(commissioned["plant"])
+        try:
+            p = cli("sweep", paths["id"], "--link", emu.url, "--control", "on", "--duration", "6", "--period", "1",
+                    "--settle", "1", "--force-duration", "3", "--json", "-o", tmp_path / "closed.npz")
+        finally:
+            s = emu.stop()
+        assert s["max_abs_voltage_v"] <= 4200
+        if p.returncode != 3:
+            break
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    tip_open, tip_closed = out["force_open"]["rms"][3], out["force_closed"]["rms"][3]
+    assert tip_closed < 0.7 * tip_open, out
+    with np.load(tmp_path / "closed.npz") as z:
+        f, mo, mc = z["force_open_f"], z["force_open_mag"][:, 3], z["force_closed_mag"][:, 3]
+    near = np.abs(f - 150.4) < 3
+    assert 20 * np.log10(mo[near].max() / mc[near].max()) > 10
