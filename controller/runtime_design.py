@@ -41,6 +41,7 @@ from plant_emulator.rig import EmulatorConfig, Rig
 from plant_emulator.sensors import output_matrix
 
 from . import gains, laws
+from .modal_model import ModalModel, fe_model
 from .design_file import DesignFileError, RuntimeDesign  # noqa: F401 (re-exported: the file format lives there)
 
 # ---------------------------------------------------------------------- building
@@ -224,11 +225,14 @@ def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float,
     return max(n, m, 1)
 
 
-def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
-          interval_steps: int | None = None, skip_singular: bool = False) -> RuntimeDesign:
-    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``); with
-    ``skip_singular`` a singular time-sharing window is left out of the cycle (listed in
-    ``meta["skipped_windows"]``) instead of refusing."""
+def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
+          interval_steps: int | None = None, skip_singular: bool = False,
+          model: ModalModel | None = None) -> RuntimeDesign:
+    """The runtime design of ``rig`` at ``rate`` [Hz] (default ``[control] rate``) from ``model``
+    (a :class:`~controller.modal_model.ModalModel`: identified by ``piezohil identify``; default
+    the rig's FE model). The rig's ``[emulator]`` table (the truth a bench would not give) is read
+    only with ``check_truth``. With ``skip_singular`` a singular time-sharing window is left out of
+    the cycle (listed in ``meta["skipped_windows"]``) instead of refusing."""
     rate = float(rate or rig.control.rate)
     dt = 1.0 / rate
     if not rig.beam.actuators:
@@ -236,7 +240,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     if not rig.sensors:
         raise laws.DesignError("the rig has no sensors: the observer needs at least one [[sensor]]")
     ob = rig.observer_config
-    design = truthmod.build(rig, EmulatorConfig())  # the design model, in the rig's numbering
+    # --- the design model (commissioning, issue 11): one ModalModel type, FE or identified.
+    design = _design_model(rig, model)
     m = design.Bv.shape[1]
     n_all = design.n_modes
     R = rig.control.weighting
@@ -262,7 +267,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
     omega_o = design.omega[:n_o]
     Bv = design.Bv[:n_o]
     A, B = _modal_dss(omega_o, Bv, dt)
-    Cu = output_matrix(design, rig.sensors)[:, :n_o]
+    Cu = design.C[:, :n_o]
     C = np.hstack([Cu, np.zeros_like(Cu)])
 
     # Kalman: white modal-force disturbance of intensity q on every mode, sampled; sensor noise.
@@ -278,8 +283,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         rn = np.where(rn > 0, rn, (1e-6 * np.array([s.full_scale for s in rig.sensors])) ** 2)
     L = kalman_gain(A, C, Q, np.diag(rn))
 
-    design_d = replace(design, zeta=np.full(design.n_modes, zeta))
-    Ap, Bp, Cp = plant_matrices(design_d, dt, rig.sensors)
+    design_d = design.with_damping(zeta) if design.source.get("kind") == "fe" else design
+    Ap, Bp, Cp = model_matrices(design_d, dt)
 
     def assemble(n_c: int, lqr: bool = False) -> RuntimeDesign:
         """Law, windows and interval for the first ``n_c`` modes (``lqr``: the sampled LQR gains
@@ -333,8 +338,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
         # to that, and a one-step interval aliases with a missed-cycle cadence: every command then
         # comes from one window). Modes the law never controls stay undamped in an undamped design
         # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
-        ctl = _truncated(design_d, n_c)
-        Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
+        ctl = design_d.truncated(n_c)
+        Ac, Bc, Cc = model_matrices(ctl, dt)
         cycle = lambda c: c * W * dt  # noqa: E731
         rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
         if W == 1:
@@ -393,12 +398,13 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = True,
             break
         n_c -= 1
     W = d.n_windows
-    ctl = _truncated(design_d, n_c)
-    Ac, Bc, Cc = plant_matrices(ctl, dt, rig.sensors)
+    ctl = design_d.truncated(n_c)
+    Ac, Bc, Cc = model_matrices(ctl, dt)
     cycle = lambda c: c * W * dt  # noqa: E731
     best = d.interval_steps
     d.meta["stability"] = {"design": _stability(Ap, Bp, Cp, Ac, Bc, Cc, d, cycle(best))}
-    d.meta["stability"]["design"]["assumed_damping"] = zeta
+    d.meta["stability"]["design"]["assumed_damping"] = zeta if design.source.get("kind") == "fe" else design.zeta.tolist()
+    d.meta["model_source"] = design.source  # where the design model came from (FE or an identification)
     d.meta["modes"] = mode_report(Ap, Bp, Cp, d, design_d.omega, design_d.zeta, n_c, n_o, late_max,
                                   None if robust is None else robust[2])
     if truth is not None:
@@ -524,3 +530,20 @@ def _amplifier(rig, rate: float) -> dict | None:
         return describe(rig, rate).as_dict()
     except ValueError:
         return None
+
+
+def _design_model(rig: Rig, model: ModalModel | None) -> ModalModel:
+    """``model`` checked against the rig's actuators and sensors, or the rig's FE model."""
+    if model is None:
+        return fe_model(rig)
+    m, p = len(rig.beam.actuators), len(rig.sensors)
+    if model.Bv.shape[1] != m or model.C.shape[0] != p:
+        raise laws.DesignError(f"the model has {model.Bv.shape[1]} actuator(s) and {model.C.shape[0]} sensor(s), "
+                               f"the rig {m} and {p}")
+    return model
+
+
+def model_matrices(model: ModalModel, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discrete ``(Ap, Bp, Cp)`` of a modal model at ``dt`` (exact ZOH, its own damping)."""
+    Ap, Bp = _modal_dss(model.omega, model.Bv, dt, model.zeta)
+    return Ap, Bp, np.hstack([model.C, np.zeros_like(model.C)])

@@ -14,12 +14,20 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the design's summary as JSON")
     p.add_argument("--skip-singular", action="store_true",
                    help="leave singular time-sharing windows out of the cycle instead of refusing")
+    # Commissioning (issue 11): design from a measured model; read the emulator's truth only on request.
+    p.add_argument("--model", default=None, metavar="MODEL.npz",
+                   help="design from this modal model (from `piezohil identify`) instead of the FE model")
+    p.add_argument("--check-truth", action="store_true",
+                   help="also check the loop on the rig's [emulator] truth model (what a bench would not know)")
     p.set_defaults(func=run)
 
 
 def describe(meta: dict) -> list[str]:
     st = meta["stability"]["design"]
+    src = meta.get("model_source", {})
     lines = [
+        f"design model: {src.get('kind', 'fe')}" + (f" ({src.get('method')}, from {src.get('sweep')})"
+                                                    if src.get("kind") == "identified" else " (the rig's FE model)"),
         f"{meta['rig']}: {meta['law']} at {meta['rate_hz']:g} Hz, R = {meta['weighting']:g} ({meta['gains']} gains)",
         f"  controlled modes {meta['control_modes']}, observer modes {meta['observer_modes']} "
         f"(of {meta['design_modes']}): " + ", ".join(f"{f:.1f}" for f in meta["frequencies_hz"]) + " Hz",
@@ -68,6 +76,24 @@ def mode_table(modes: list[dict], which: str, late: int) -> list[str]:
     return out
 
 
+def _load_model(path: str, rig):
+    """A modal model for ``rig`` (identified from a sweep of it), or a one-line error."""
+    from controller.cli import UsageError
+    from controller.modal_model import ModalModel, ModelFileError
+
+    try:
+        mm = ModalModel.load(path)
+    except ModelFileError as exc:
+        raise UsageError(str(exc)) from None
+    if mm.meta.get("rig") not in (None, rig.name):
+        raise UsageError(f"{path}: the model is of rig {mm.meta['rig']!r}, not {rig.name!r}")
+    kinds = [s.kind for s in rig.sensors]
+    if mm.meta.get("sensor_kinds") not in (None, kinds):
+        raise UsageError(f"{path}: the model's sensors {mm.meta['sensor_kinds']} are not the rig's {kinds}")
+    mm.source = {**mm.source, "file": str(path)}
+    return mm
+
+
 def run(args) -> int:
     from controller import runtime_design as rd
     from plant_emulator import rig as rigmod
@@ -78,9 +104,12 @@ def run(args) -> int:
 
     argtypes.check_output(args.output, "-o/--output")
     r = rigmod.load(args.rig)
-    d = rd.build(r, args.rate, skip_singular=args.skip_singular)
+    model = _load_model(args.model, r) if args.model else None
+    d = rd.build(r, args.rate, check_truth=args.check_truth, skip_singular=args.skip_singular, model=model)
+    from controller import robustness
     from controller.commands.linkopen import link_capacity
 
+    d.meta["robustness"] = robustness.analyse(d)
     amp = d.meta.get("amplifier") or {}
     load = link_capacity(r.link.url, d.n_outputs, d.n_inputs, d.meta["rate_hz"],
                          1000.0 / amp.get("heartbeat_ms", 20))  # refuse a loop the link cannot carry
@@ -100,5 +129,6 @@ def run(args) -> int:
     else:
         print("\n".join(describe(d.meta)))
         print(f"  {d.meta['link_load']}")
+        print("\n".join(robustness.describe(d.meta["robustness"])))
         print(f"  written to {args.output}")
     return 0
