@@ -185,7 +185,7 @@ def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tm
     p = tmp_path / "mis.toml"
     p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text() + MISMATCH)
     for rate in (5000, 10000, 20000):
-        d = rd.build(rigmod.load(p), rate)
+        d = rd.build(rigmod.load(p), rate, check_truth=True)  # the [emulator] truth only when asked (issue 11)
         t = d.meta["stability"]["truth"]
         assert t["stable"], (rate, t)
         assert t["above_nyquist_min_rate_ratio"] > 0.4, (rate, t)
