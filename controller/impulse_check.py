@@ -44,7 +44,7 @@ def impulse_attenuation(d, link, duration: float = 0.6, settle: float = 1.0) -> 
         n = min(len(yu), len(yc))
         both = oku[:n] & okc[:n]
         t = np.arange(n)[both] * d.dt
-        out.update(metrics(t, yu[:n][both], yc[:n][both], duration))
+        out.update(metrics(t, yu[:n][both], t, yc[:n][both], duration))
         out["samples_compared"] = int(both.sum())
     return out
 
@@ -90,4 +90,4 @@ def simulate_attenuation(d, truth, tip_node: int, node: int, amplitude: float, p
             xp = Ap @ xp + Bp @ v_held + Bf * f
         tips[control] = tip
     t = np.arange(steps) * dt
-    return metrics(t, tips[False], tips[True], duration)
+    return metrics(t, tips[False], t, tips[True], duration)

@@ -30,7 +30,11 @@ class SweepController(Controller):
     def __init__(self, d, link, plan: np.ndarray, options: Options | None = None, law: bool = False,
                  full_scale=None):
         super().__init__(d, _SentLog(link, self), None, options or Options())
-        self.law = law
+        self.closed_loop = law  # the runtime's pluggable law (self.law) stays the design's feedback
+        if not law:
+            # An open-loop excitation is not feedback: its ramp must not read as a growing loop (the
+            # growth guard is off; the clamp, ADC, overrun, status and amplifier guards stay on).
+            self.law.feedback = False
         fs = np.asarray(full_scale if full_scale is not None else d.meta["sensor_full_scale"], float)
         self._sat = fs * (1 - 1.5 / 32767)  # within 1.5 LSB of full scale: the ADC clipped
         self.reset(plan)
@@ -55,7 +59,7 @@ class SweepController(Controller):
         k = self._unwrap(sample.seq)
         if self.k_last is not None and k <= self.k_last:
             return None  # old or repeated
-        if self.law:
+        if self.closed_loop:
             v = super().update(sample)  # observer + law (also keeps k_last and the gap count)
         else:
             if self.k_last is not None:

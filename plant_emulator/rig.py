@@ -162,20 +162,23 @@ class ObserverConfig:
     the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = chosen by the
     gains: see below; at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
     [N/sqrt(kg) per sqrt(Hz)] on each mode. ``measurement_noise``: RMS sensor noise in the
-    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "robust"
-    (default: per mode the gains, no larger than the sampled LQR's, that damp it fastest in the worst
-    of 0..``late_samples`` late setpoints; the law then controls every mode below the Nyquist
-    frequency that such gains damp), "discrete" (LQR of the sampled modal model) or "continuous"
-    (the paper's eqs. 22-23 as they are). ``late_samples``: setpoint delay beyond the predicted
-    sample the design must tolerate (0-3; default 3: with 2, modes up to a quarter of the loop rate
-    qualify, and on a loaded host that 3-mode design at 5 kHz was driven to the clamp in demo runs
-    where the 3-sample one never was, docs/RUNTIME_MODES.md)."""
+    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "discrete"
+    (default: LQR of the sampled modal model on the modes with at least eight samples a period),
+    "robust" (per mode the gains, no larger than the sampled LQR's, that damp it fastest in the
+    worst of 0..``late_samples`` late setpoints; the law then controls every mode below the Nyquist
+    frequency that such gains damp) or "continuous" (the paper's eqs. 22-23 as they are).
+    ``late_samples``: setpoint delay beyond the predicted sample a "robust" design must tolerate
+    (0-3, default 3). "discrete" stays the default because it is the one that holds on a plant
+    unlike its model: simulated on the mismatched plant of issue 16 (refine 10, consistent mass,
+    damping 0.003, stiffness -10 %, mass +5 %) the built-in cantilever's discrete design attenuates
+    the tip 2.7x, the robust one with late_samples = 3 diverges (0.03x), with 2 gives 4.2x but was
+    driven to the clamp in demo runs on a loaded host (docs/RUNTIME_MODES.md)."""
 
     modes: int = 0
     control_modes: int = 0
     process_noise: float = 1e-4
     measurement_noise: float = 0.0
-    gains: str = "robust"
+    gains: str = "discrete"
     late_samples: int = 3
 
 

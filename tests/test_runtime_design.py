@@ -123,7 +123,7 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     p = tmp_path / "wild.toml"
     text = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
     wild = text.replace("weighting = 50.0", "weighting = 1e-3") + "\n[observer]\ncontrol_modes = 3\n"
-    p.write_text(wild + "late_samples = 2\n")
+    p.write_text(wild + "gains = \"robust\"\nlate_samples = 2\n")
     assert rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]
     p.write_text(wild + 'gains = "discrete"\n')
     assert not rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]

@@ -22,9 +22,17 @@ mass_error = 0.05
 """
 
 
+#: The delay-robust law is opt-in ([observer] gains = "robust"; the default stays "discrete",
+#: which holds on a plant unlike its model: plant_emulator/rig.py ObserverConfig).
+BUILTIN = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+ROBUST = '\n[observer]\ngains = "robust"\n'
+
+
 @pytest.fixture(scope="module")
-def rig():
-    return rigmod.load("steel-cantilever")
+def rig(tmp_path_factory):
+    p = tmp_path_factory.mktemp("robust") / "steel-cantilever-robust.toml"
+    p.write_text(BUILTIN + ROBUST)
+    return rigmod.load(p)
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +77,7 @@ def test_every_dampable_mode_below_nyquist_is_controlled(rig, designs, tmp_path,
     else:
         p = tmp_path / "late.toml"
         p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
-                     + f"\n[observer]\nlate_samples = {late}\n")
+                     + f"\n[observer]\ngains = \"robust\"\nlate_samples = {late}\n")
         d = rd.build(rigmod.load(p), rate)
     modes = d.meta["modes"]
     roles = [m["role"] for m in modes]
@@ -183,7 +191,7 @@ def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tm
     measured 0.83, 0.48 and 0.91 at 5, 10 and 20 kHz, the 10 kHz one on the 11 kHz mode with one
     late setpoint). Modes dying by more than 1e-6 a cycle on their own are not resolved."""
     p = tmp_path / "mis.toml"
-    p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text() + MISMATCH)
+    p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text() + MISMATCH + ROBUST)
     for rate in (5000, 10000, 20000):
         d = rd.build(rigmod.load(p), rate, check_truth=True)  # the [emulator] truth only when asked (issue 11)
         t = d.meta["stability"]["truth"]
