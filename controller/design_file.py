@@ -12,6 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_protocol.layout import MAX_NODE
+from firmware_protocol.messages import SENSOR_KINDS
+
 from .errors import DesignFileError
 
 FORMAT = "piezohil-design"
@@ -153,13 +156,13 @@ def _check_meta(meta: dict, p: int, m: int, bad) -> None:
         raise bad(f"metadata 'rate_hz' must be a whole number of Hz in [{RATE_HZ[0]}, {RATE_HZ[1]}], got {rate!r}")
     if abs(dt * rate - 1.0) > 1e-9:
         raise bad(f"metadata 'dt' ({dt!r} s) must be 1 / rate_hz ({1.0 / rate!r} s)")
-    seq("sensor_kinds", p, lambda x: x in ("strain", "displacement"), '"strain"/"displacement"')
+    seq("sensor_kinds", p, lambda x: x in SENSOR_KINDS, "/".join(f'"{k}"' for k in SENSOR_KINDS))
     seq("sensor_full_scale", p, is_pos, "positive numbers")
     seq("sensor_places", p, is_int, "integers")
     seq("actuator_elements", m, is_int, "integers")
     v = meta.get("node_id")
-    if not is_int(v) or not 0 <= v <= 15:
-        raise bad(f"metadata 'node_id' must be in [0, 15], got {v!r}")
+    if not is_int(v) or not 0 <= v <= MAX_NODE:
+        raise bad(f"metadata 'node_id' must be in [0, {MAX_NODE}], got {v!r}")
     v = meta.get("loss_periods")
     if not is_int(v) or not LOSS_PERIODS[0] <= v <= LOSS_PERIODS[1] or v / meta["rate_hz"] > MAX_LOSS_S:
         raise bad(f"metadata 'loss_periods' must be in [{LOSS_PERIODS[0]}, {LOSS_PERIODS[1]}] periods and at most "

@@ -63,12 +63,6 @@ class ModalLaw:
     def n_actuators(self) -> int:
         return self.B.shape[1]
 
-    def window_index(self, t: float) -> int:
-        """Active window at time ``t`` [s]."""
-        if len(self.windows) == 1:
-            return 0
-        return int(np.floor(t / self.interval + 1e-9)) % len(self.windows)
-
     def window_schedule(self, n_steps: int, dt: float) -> np.ndarray:
         """Active window index at each of ``n_steps`` control steps of ``dt`` [s]."""
         if len(self.windows) == 1:

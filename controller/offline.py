@@ -87,9 +87,7 @@ def setup(rig: Rig, skip_singular: bool = False, reading: str = "piezohil") -> S
     law = None
     if c.enabled and rig.beam.actuators:
         law = design_law(rig, plant, dt, skip_singular)
-    vlim = model.voltage_limits.copy()
-    if rig.limits.voltage:
-        vlim = np.minimum(vlim, rig.limits.voltage)
+    vlim = beammod.voltage_clamp(model.voltage_limits, rig.limits.voltage)
     return Setup(rig, plant, law, dt, c.horizon, load_of(rig), vlim)
 
 

@@ -70,7 +70,7 @@ class Evaluator:
             law = design_law(r, plant, self.dt)
         except laws.DesignError:
             return None
-        vlim = model.voltage_limits if not r.limits.voltage else np.minimum(model.voltage_limits, r.limits.voltage)
+        vlim = beammod.voltage_clamp(model.voltage_limits, r.limits.voltage)
         return Member(plant, law, self.load, c.damping, vlim)
 
     def costs(self, configs: list[tuple[int, ...]]) -> list[float]:

@@ -27,8 +27,8 @@ import numpy as np
 
 from firmware_protocol.links import LinkClosed
 from firmware_protocol.layout import ESTOP_RELEASE_KEY
-from firmware_protocol.messages import (PROTOCOL_VERSION, Command, CommandCode, Handshake, Sample, Setpoint,
-                                        State, Status, fault_names)
+from firmware_protocol.messages import (PROTOCOL_VERSION, SENSOR_KINDS, Command, CommandCode, Handshake, Sample,
+                                        Setpoint, State, Status, fault_names)
 from firmware_protocol.payload import float32
 
 from plant_emulator.realtime import (FAULTS, MAX_SLEEP, ExitReason, Histogram, MonotonicClock, Periodic,
@@ -153,12 +153,11 @@ def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[
             if o.limit < c - lsb or o.limit > c * (1 + tol):
                 out.append(f"output {j + 1}: amplifier limit {o.limit:.4g} V, rig clamp {c:.4g} V "
                            "(set [limits] voltage to the amplifier's range)")
-    kinds = {"strain": 1, "displacement": 2}
     if len(hs.inputs) != d.n_inputs:
         out.append(f"amplifier has {len(hs.inputs)} input(s), the rig {d.n_inputs} sensor(s)")
     else:
         for i, (ch, k, fs) in enumerate(zip(hs.inputs, d.meta["sensor_kinds"], d.meta["sensor_full_scale"])):
-            if int(ch.kind) != kinds[k]:
+            if int(ch.kind) != SENSOR_KINDS[k]:
                 out.append(f"input {i + 1}: amplifier reports kind {int(ch.kind)}, the rig a {k} sensor")
             elif float32(ch.full_scale) != float32(fs):  # equal as the wire carries them
                 out.append(f"input {i + 1}: full scale {ch.full_scale:.9g}, the rig {fs:.9g}")

@@ -305,11 +305,9 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             Kv = win.K / mpv[:, None]  # moments -> volts
             K[i, :, :n_c] = Kv[:, :n_c]
             K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
-        from plant_emulator.beam import build as build_beam
+        from plant_emulator.beam import build as build_beam, voltage_clamp
 
-        vlim = build_beam(rig.beam).voltage_limits.astype(float)
-        if rig.limits.voltage:
-            vlim = np.minimum(vlim, rig.limits.voltage)
+        vlim = voltage_clamp(build_beam(rig.beam).voltage_limits, rig.limits.voltage)
 
         meta = {
             "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,

@@ -82,8 +82,7 @@ class Plant:
         self.free = free
         self.loads_per_volt = design.actuator_loads_free * design.moment_per_volt[None, :]  # (n_free, m)
         cfg = rig.emulator_config
-        cap = rig.limits.voltage
-        self.amp_limits = [min(float(v), cap) if cap > 0 else float(v) for v in design.voltage_limits]
+        self.amp_limits = [float(v) for v in beammod.voltage_clamp(design.voltage_limits, rig.limits.voltage)]
         self.slew = cfg.slew_rate if cfg.slew_rate >= 0 else rig.limits.slew_rate
         self.bandwidth = cfg.bandwidth
 

@@ -20,7 +20,7 @@ from plant_emulator import rig as rigmod
 from plant_emulator.materials import G1278, KYNAR, PZT, STEEL, ALUMINIUM
 
 from . import indices, offline, placement, stability
-from .laws import DesignError
+from .laws import LAWS, DesignError
 from .simulation import Load, Member, SimResult, simulate
 
 THICKNESSES_MM = [0.525, 1.05, 2.1, 4.2, 8.4]
@@ -362,7 +362,7 @@ class Study:
         cols = ["rig", "law", "U_d", "U_c", "U_E", "peak |y| (m)", "peak V", "clamped", "cycle radius"]
         t = Table("laws", "MIMSC against plain IMSC and the pseudo-inverse baseline (R = 50)", cols)
         for name in ("steel-cantilever", "steel-cantilever-two", "overhung-steel"):
-            for law in ("mimsc", "imsc", "pinv"):
+            for law in LAWS:
                 r = offline.with_control(rigmod.load(name), law=law)
                 row = self.case(r, f"{name}/{law}")
                 row["rig"], row["law"] = name, law

@@ -79,6 +79,10 @@ class InputKind(enum.IntEnum):
     DISPLACEMENT = 2  #: m
 
 
+#: The sensor-kind names rig and design files use, and the protocol :class:`InputKind` of each.
+SENSOR_KINDS: dict[str, InputKind] = {"strain": InputKind.STRAIN, "displacement": InputKind.DISPLACEMENT}
+
+
 @dataclass(slots=True, eq=True)
 class Status:
     """Heartbeat, sent both ways (controller -> amplifier and amplifier -> controller).
@@ -156,11 +160,6 @@ class Sample:
     device_time_us: int
     readings: tuple[float, ...]
     rx_time: float | None = field(default=None, compare=False)
-
-    @property
-    def device_time(self) -> float:
-        """Device timestamp in seconds (modulo 2**32 us)."""
-        return self.device_time_us * 1e-6
 
 
 @dataclass(slots=True, eq=True)

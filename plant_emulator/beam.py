@@ -124,13 +124,15 @@ class BeamModel:
         f[dof_index(node, "theta")] = moment
         return f
 
-    def free_position(self, node: int, name: str) -> int | None:
-        """Index of a DOF among the free ones, or None if it is restrained."""
-        hits = np.flatnonzero(self.free == dof_index(node, name))
-        return int(hits[0]) if hits.size else None
-
     def total_mass(self) -> float:
         return float(sum(s.mass_per_length * L for s, L in zip(self.sections, self.lengths)))
+
+
+def voltage_clamp(voltage_limits, cap: float) -> np.ndarray:
+    """The clamp per actuator [V]: each material's ``voltage_limits`` [V], capped by ``cap`` [V]
+    (``[limits] voltage``; 0 = no cap). The one place the clamp is computed."""
+    v = np.array(voltage_limits, dtype=float)
+    return np.minimum(v, cap) if cap > 0 else v
 
 
 def build(spec: BeamSpec) -> BeamModel:

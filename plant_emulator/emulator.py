@@ -30,19 +30,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_protocol.messages import PROTOCOL_VERSION, Command, CommandCode, Setpoint, Status
+from firmware_protocol.messages import (COMM_BAD_FRAMES, COMM_WINDOW, PROTOCOL_VERSION, Command, CommandCode, Fault,
+                                        Setpoint, State, Status)
 
 from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
 from .realtime import ExitReason, Histogram, MonotonicClock, Rate, frozen_gc
 from .rig import EmulatorConfig, Rig
-from .safety import ARMED, FAULT_COMM, FAULT_PROTOCOL, Safety
+from .safety import Safety
 from .wire import describe as describe_amplifier
 from .sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard (README: 20 Hz)
-COMM_WINDOW = 0.1  #: s, = firmware_protocol.messages.COMM_WINDOW
-COMM_BAD_FRAMES = 20  #: = firmware_protocol.messages.COMM_BAD_FRAMES
 MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
 
 
@@ -194,8 +193,8 @@ class Emulator:
             self.stats.controller_heartbeats += 1
             if m.version != PROTOCOL_VERSION:
                 self.stats.protocol_mismatches += 1
-                if not self.safety.faults & FAULT_PROTOCOL:
-                    self.safety.fault(FAULT_PROTOCOL)
+                if not self.safety.faults & int(Fault.PROTOCOL):
+                    self.safety.fault(int(Fault.PROTOCOL))
                     return "status"
         return None
 
@@ -206,10 +205,10 @@ class Emulator:
         if k - self._comm_start >= self.comm_window_steps:
             self._comm_start = k
             self._comm_bad = counters.frames_bad
-        elif self.safety.state != ARMED:
+        elif self.safety.state != State.ARMED:
             self._comm_bad = counters.frames_bad  # only bad frames while ARMED count
         elif counters.frames_bad - self._comm_bad >= COMM_BAD_FRAMES:
-            self.safety.fault(FAULT_COMM)
+            self.safety.fault(int(Fault.COMM))
 
     def status(self, seq: int, counters):
         """STATUS_AMP: state, faults, session; rx_bad counts damaged frames only (``frames_bad``:
@@ -224,7 +223,7 @@ class Emulator:
         s = self.safety
         target = s.tick(self.k * self.dt)
         amp = self.amplifier
-        if s.state == ARMED:
+        if s.state == State.ARMED:
             volts = amp.update(target)
         else:
             amp.zero()

@@ -1,7 +1,8 @@
 """The amplifier's safety logic: sessions, arming, setpoint validation, watchdog, e-stop, faults.
 
-States are the protocol's (:class:`firmware_protocol.messages.State` values, mirrored here so the
-logic can be tested without a link); firmware_protocol/README.md has the full state table.
+States and fault bits are the protocol's (:class:`firmware_protocol.messages.State`,
+:class:`~firmware_protocol.messages.Fault`; pure enums, so the logic is still tested without a
+link); firmware_protocol/README.md has the full state table.
 
 - IDLE: outputs 0 V, setpoints rejected ("not_armed"). ARM of the current session -> ARMED.
 - ARMED: the newest valid setpoint is the output target. A setpoint is valid when it carries the
@@ -26,15 +27,10 @@ import random
 from collections import Counter
 from typing import Sequence
 
-IDLE, ARMED, FAULT, ESTOP = 0, 1, 2, 3
-STATE_NAMES = {IDLE: "IDLE", ARMED: "ARMED", FAULT: "FAULT", ESTOP: "ESTOP"}
-FAULT_OVERVOLTAGE = 1 << 0
-FAULT_WATCHDOG = 1 << 3
-FAULT_COMM = 1 << 4
-FAULT_ESTOP = 1 << 5
-FAULT_PROTOCOL = 1 << 7
-WARNINGS = FAULT_OVERVOLTAGE  #: bits that do not change the state
-ESTOP_RELEASE_KEY = 0x5AFE  #: = firmware_protocol.layout.ESTOP_RELEASE_KEY
+from firmware_protocol.layout import ESTOP_RELEASE_KEY
+from firmware_protocol.messages import WARNING_FAULTS, Fault, State
+
+IDLE, ARMED, FAULT, ESTOP = State.IDLE, State.ARMED, State.FAULT, State.ESTOP
 
 #: Reasons a setpoint is rejected (keys of ``Safety.rejected``).
 REASONS = ("not_armed", "session", "channels", "not_finite", "beyond_limit", "out_of_sequence", "stale")
@@ -108,9 +104,9 @@ class Safety:
         if self.state == ARMED:
             return True
         if self.state != IDLE:
-            return self._refuse("ARM", STATE_NAMES[self.state])
+            return self._refuse("ARM", State(self.state).name)
         self.state = ARMED
-        self.faults &= ~WARNINGS
+        self.faults &= ~WARNING_FAULTS
         self.last_seq = None  # a new arming may start at any sequence number
         self.last_valid = now
         self.target = [0.0] * self.m
@@ -132,8 +128,8 @@ class Safety:
         if self.state == ARMED:
             self._leave_armed()
         self.state = ESTOP
-        self.faults |= FAULT_ESTOP
-        self.faults_seen |= FAULT_ESTOP
+        self.faults |= int(Fault.ESTOP)
+        self.faults_seen |= int(Fault.ESTOP)
         self._safe()
 
     def clear_fault(self, session: int | None = None, key: int = 0) -> bool:
@@ -149,7 +145,7 @@ class Safety:
             self.faults = 0
             self._safe()
         else:
-            self.faults &= ~WARNINGS
+            self.faults &= ~WARNING_FAULTS
         return True
 
     def fault(self, bit: int) -> None:
@@ -184,8 +180,8 @@ class Safety:
         if reason is not None:
             self.rejected[reason] += 1
             if reason == "beyond_limit":
-                self.faults |= FAULT_OVERVOLTAGE
-                self.faults_seen |= FAULT_OVERVOLTAGE
+                self.faults |= int(Fault.OVERVOLTAGE)
+                self.faults_seen |= int(Fault.OVERVOLTAGE)
             return reason
         if self._pending is not None:
             self.superseded += 1
@@ -225,12 +221,12 @@ class Safety:
             self.last_valid = now
         elif now - self.last_valid > self.watchdog:
             self.watchdog_trips += 1
-            self.fault(FAULT_WATCHDOG)
+            self.fault(int(Fault.WATCHDOG))
         return self.target
 
     def summary(self) -> dict:
         return {
-            "state": STATE_NAMES[self.state],
+            "state": State(self.state).name,
             "faults": self.faults,
             "faults_seen": self.faults_seen,
             "session": self.session,

@@ -61,10 +61,6 @@ class TruthModel:
     def refine(self) -> int:
         return self.config.refine
 
-    def truth_node(self, rig_node: int) -> int:
-        """Truth-mesh node (1-based) of a rig node (1-based)."""
-        return (rig_node - 1) * self.config.refine + 1
-
 
 def build(rig: Rig, config: EmulatorConfig | None = None) -> TruthModel:
     """The truth model of ``rig`` per ``config`` (default: the rig's own ``[emulator]`` table)."""
@@ -225,7 +221,3 @@ class Stepper:
         qd += b2 * g
         q[:] = t
         np.dot(self.C, q, out=self._outputs)
-
-    def nodal_deflections(self) -> np.ndarray:
-        """True deflections y [m] at the rig's nodes."""
-        return self.truth.Y @ self.q

@@ -177,7 +177,9 @@ class TruthLog:
 
     def _marks(self, t: np.ndarray, state: np.ndarray, paths: list[str]) -> None:
         """Gaps (skipped steps) as Clears, and the safety state where it changes."""
-        from .safety import STATE_NAMES
+        from firmware_protocol.messages import State
+
+        names = {int(x): x.name for x in State}
 
         rr, dt = self.rr, self.emu.dt
         prev_t = np.concatenate([[self._last_t if self._last_t is not None else t[0]], t[:-1]])
@@ -192,7 +194,7 @@ class TruthLog:
         ch = np.flatnonzero(state != prev_s)
         if ch.size:
             rr.send_columns("/plant/safety/state", indexes=[rr.TimeColumn("t", duration=t[ch])],
-                            columns=rr.StateChange.columns(state=[STATE_NAMES.get(int(s), str(s)) for s in state[ch]]),
+                            columns=rr.StateChange.columns(state=[names.get(int(s), str(s)) for s in state[ch]]),
                             recording=self.rec)
         self._last_t, self._last_state = float(t[-1]), float(state[-1])
 

@@ -14,7 +14,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-KINDS = {"strain": 1, "displacement": 2}  #: protocol InputKind values
 
 
 def _f32(x: float) -> float:
@@ -49,11 +48,11 @@ class AmplifierSpec:
 
     def handshake(self, session: int = 1, seq: int = 0):
         """The :class:`~firmware_protocol.messages.Handshake` of this amplifier."""
-        from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
+        from firmware_protocol.messages import Handshake, SENSOR_KINDS, InputChannel, OutputChannel
 
         return Handshake(
             tuple(OutputChannel(f, c) for f, c in zip(self.output_full_scale, self.clamp)),
-            tuple(InputChannel(InputKind(KINDS[k]), fs) for k, fs in zip(self.input_kinds, self.input_full_scale)),
+            tuple(InputChannel(SENSOR_KINDS[k], fs) for k, fs in zip(self.input_kinds, self.input_full_scale)),
             rate_hz=self.rate_hz, node_id=self.node_id, seq=seq & 0xFF, session=session,
             watchdog_ms=self.watchdog_ms, heartbeat_ms=self.heartbeat_ms)
 
@@ -82,14 +81,13 @@ def sensor_name(s) -> str:
 def describe(rig, rate: float = 0.0, config=None) -> AmplifierSpec:
     """The amplifier of ``rig`` sampling at ``rate`` [Hz] (0: ``[emulator] rate``, else the control
     rate). ValueError on a rate, watchdog or full scale the wire cannot carry."""
-    from .beam import build as build_beam
+    from .beam import build as build_beam, voltage_clamp
 
     cfg = config or rig.emulator_config
     rate = rate or cfg.rate or rig.control.rate
     if not (rate > 0 and float(rate).is_integer() and rate <= 65535):
         raise ValueError(f"the amplifier's rate must be a whole number of Hz in 1..65535, got {rate}")
-    cap = rig.limits.voltage
-    clamp = tuple(min(float(v), cap) if cap > 0 else float(v) for v in build_beam(rig.beam).voltage_limits)
+    clamp = tuple(float(v) for v in voltage_clamp(build_beam(rig.beam).voltage_limits, rig.limits.voltage))
     fs = cfg.output_full_scale
     out_fs = tuple(_f32(fs if fs > 0 else 1.25 * c) for c in clamp)
     for c, f in zip(clamp, out_fs):

@@ -209,6 +209,4 @@ def test_mirrored_constants_agree():
     assert safety.ESTOP_RELEASE_KEY == layout.ESTOP_RELEASE_KEY
     assert (emulator.COMM_BAD_FRAMES, emulator.COMM_WINDOW) == (messages.COMM_BAD_FRAMES, messages.COMM_WINDOW)
     assert dbc.CONTROLLER_HEARTBEAT_MS == runtime.HEARTBEAT_PERIOD * 1000 == 1000 / capacity.CTRL_HEARTBEAT_HZ
-    assert {safety.FAULT_WATCHDOG, safety.FAULT_COMM, safety.FAULT_ESTOP, safety.FAULT_PROTOCOL,
-            safety.FAULT_OVERVOLTAGE} == {int(Fault.WATCHDOG), int(Fault.COMM), int(Fault.ESTOP),
-                                          int(Fault.PROTOCOL), int(Fault.OVERVOLTAGE)}
+    assert (safety.IDLE, safety.ARMED, safety.FAULT, safety.ESTOP) == tuple(messages.State)

@@ -16,6 +16,8 @@ import json
 import sys
 import time
 
+from firmware_protocol.layout import MAX_NODE
+
 ACTIONS = ("status", "clear", "arm", "disarm", "estop")
 
 
@@ -24,7 +26,7 @@ def register(sub) -> None:
                        description=__doc__.split("\n\n")[0])
     p.add_argument("action", choices=ACTIONS)
     p.add_argument("--link", required=True, metavar="URL", help="link URL (serial:///dev/pts/N, can://...)")
-    p.add_argument("--node", type=int, default=1, help="amplifier node id 0..15 (default 1)")
+    p.add_argument("--node", type=int, default=1, help=f"amplifier node id 0..{MAX_NODE} (default 1)")
     p.add_argument("--estop", action="store_true",
                    help="with clear: release an ESTOP latch (sends the release key; do it deliberately)")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="answer timeout (default 2 s)")
@@ -105,8 +107,8 @@ def run(args) -> int:
     from firmware_protocol.layout import ESTOP_RELEASE_KEY
     from firmware_protocol.messages import PROTOCOL_VERSION, CommandCode, State, Status
 
-    if not 0 <= args.node <= 15:
-        raise UsageError("--node must be 0..15")
+    if not 0 <= args.node <= MAX_NODE:
+        raise UsageError(f"--node must be 0..{MAX_NODE}")
     if args.estop and args.action != "clear":
         raise UsageError("--estop goes with clear (it releases an ESTOP latch)")
     if args.timeout <= 0:

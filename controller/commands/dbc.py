@@ -12,7 +12,8 @@ import sys
 from pathlib import Path
 
 from firmware_protocol.dbc import default_handshake, generate_dbc
-from firmware_protocol.messages import InputKind
+from firmware_protocol.layout import MAX_NODE
+from firmware_protocol.messages import SENSOR_KINDS
 from firmware_protocol.scaling import DEFAULT_INPUT_FS, DEFAULT_OUTPUT_FS
 
 
@@ -26,12 +27,12 @@ def register(subparsers) -> None:
                    help="rig file, built-in rig name or design file (.npz): the DBC of its amplifier")
     p.add_argument("--fd", action="store_true", help="CAN FD layout (frames up to 64 bytes)")
     p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate for a rig (default its own)")
-    p.add_argument("--node", type=int, default=None, help="amplifier node id 0..15 (default the rig's, else 1)")
+    p.add_argument("--node", type=int, default=None, help=f"amplifier node id 0..{MAX_NODE} (default the rig's, else 1)")
     p.add_argument("--outputs", type=int, default=8, help="without a rig: output channels (default 8)")
     p.add_argument("--inputs", type=int, default=8, help="without a rig: input channels (default 8)")
     p.add_argument("--output-fs", type=float, default=DEFAULT_OUTPUT_FS, help="without a rig: output full scale, V")
     p.add_argument("--input-fs", type=float, default=DEFAULT_INPUT_FS, help="without a rig: input full scale, SI")
-    p.add_argument("--input-kind", choices=[k.name.lower() for k in InputKind], default="strain",
+    p.add_argument("--input-kind", choices=list(SENSOR_KINDS), default="strain",
                    help="without a rig: the kind of every input")
     p.set_defaults(func=run)
 
@@ -67,8 +68,8 @@ def amplifier_of(ref: str, rate: float | None):
 def run(args: argparse.Namespace) -> int:
     from controller.errors import UsageError
 
-    if args.node is not None and not 0 <= args.node <= 15:
-        raise UsageError("--node must be 0..15")
+    if args.node is not None and not 0 <= args.node <= MAX_NODE:
+        raise UsageError(f"--node must be 0..{MAX_NODE}")
     if args.rig is not None:
         spec, name = amplifier_of(args.rig, args.rate)
         node = spec.node_id if args.node is None else args.node
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             if not v > 0 or v == float("inf"):
                 raise UsageError(f"{name} must be a positive finite number")
         hs = default_handshake(args.outputs, args.inputs, args.output_fs, args.input_fs,
-                               InputKind[args.input_kind.upper()])
+                               SENSOR_KINDS[args.input_kind])
         text = generate_dbc(fd=args.fd, node=1 if args.node is None else args.node, handshake=hs)
     sys.stdout.write(text)
     return 0

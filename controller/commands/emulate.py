@@ -97,9 +97,9 @@ class OutputTrace:
             self.inner.record(emu)
 
     def as_list(self) -> list[dict]:
-        from plant_emulator.safety import STATE_NAMES
+        from firmware_protocol.messages import State
 
-        return [{"mono_s": m, "t_s": t, "state": STATE_NAMES[s], "v": v} for m, t, s, v in self.events]
+        return [{"mono_s": m, "t_s": t, "state": State(s).name, "v": v} for m, t, s, v in self.events]
 
     def at_clamp(self, dt: float) -> dict:
         """How long the outputs were at the clamp: steps, their time [s], first and last (monotonic s)."""

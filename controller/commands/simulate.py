@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from controller import argtypes
+from controller.laws import LAWS
 
 MAX_SIM_BYTES = 2 << 30  #: state history of one simulate run
 
@@ -22,7 +23,7 @@ def register(sub) -> None:
     g.add_argument("--reading", choices=["piezohil", "paper"], default="piezohil",
                    help="paper: t* = 0.1 s and the time-shared window switched every step (the settings the "
                         "paper's numbers imply); piezohil (default): [control] horizon and the auto interval")
-    g.add_argument("--law", choices=["mimsc", "imsc", "pinv"], help="override [control] law")
+    g.add_argument("--law", choices=list(LAWS), help="override [control] law")
     g.add_argument("--weighting", "-R", type=argtypes.number(1e-6, 1e6), help="override [control] weighting R")
     g.add_argument("--interval", type=argtypes.number(0.0, 10.0, lo_open=True, unit="s"), help="override the time-sharing interval [s]")
     g.add_argument("--damping", type=argtypes.number(0.0, 0.99), help="override the modal damping ratio of the plant")
