@@ -34,6 +34,15 @@ LOSS_PERIODS = (1, 100_000)  #: periods without a sample before the link counts 
 MAX_LOSS_S = 10.0  #: ... and at most this long at the design's rate
 
 
+@dataclass(frozen=True)
+class Excitation:
+    """The excitation a run applies: ``node`` (1-based), ``amplitude`` [N], ``duration`` [s]."""
+
+    node: int
+    amplitude: float
+    duration: float
+
+
 @dataclass
 class RuntimeDesign:
     """Arrays of the runtime controller (see the module docstring). ``meta`` is JSON-ready."""
@@ -47,9 +56,75 @@ class RuntimeDesign:
     interval_steps: int
     meta: dict = field(default_factory=dict)
 
+    # Typed views of the metadata the runtime reads (checked by :meth:`load`; ``meta`` stays the
+    # file's JSON, so files written before these existed load unchanged).
+    @property
+    def rate_hz(self) -> float:
+        """Loop rate [Hz] (a whole number)."""
+        return float(self.meta["rate_hz"])
+
     @property
     def dt(self) -> float:
-        return float(self.meta["dt"])
+        """Loop period [s], ``1 / rate_hz``."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def loss_periods(self) -> int:
+        """Periods without a sample before the link counts as lost (1000 in a hand-built design
+        without it; a loaded file always has it)."""
+        return int(self.meta.get("loss_periods", 1000))
+
+    @property
+    def node_id(self) -> int:
+        """The amplifier's CAN node (1 in a hand-built design without it)."""
+        return int(self.meta.get("node_id", 1))
+
+    @property
+    def sensor_kinds(self) -> list[str]:
+        """Per input, "strain" or "displacement" (keys of ``firmware_protocol.messages.SENSOR_KINDS``)."""
+        return list(self.meta["sensor_kinds"])
+
+    @property
+    def sensor_full_scale(self) -> list[float]:
+        """Per input, the full scale in its SI unit (m/m or m)."""
+        return [float(x) for x in self.meta["sensor_full_scale"]]
+
+    @property
+    def sensor_places(self) -> list[int]:
+        """Per input, the element (strain) or node (displacement) it sits on, 1-based."""
+        return [int(x) for x in self.meta["sensor_places"]]
+
+    @property
+    def actuator_elements(self) -> list[int]:
+        """Per output, the element its actuator is bonded to, 1-based."""
+        return [int(x) for x in self.meta["actuator_elements"]]
+
+    @property
+    def excitation(self) -> Excitation:
+        """The rig's excitation pulse (node 1-based, amplitude [N], duration [s])."""
+        ex = self.meta["excitation"]
+        return Excitation(int(ex["node"]), float(ex["amplitude"]), float(ex["duration"]))
+
+    @property
+    def amplifier(self) -> dict:
+        """The amplifier the rig describes (``plant_emulator.wire.AmplifierSpec.as_dict``), {} when
+        the design has none (kept a dict: loading a design imports no plant_emulator code)."""
+        return self.meta.get("amplifier") or {}
+
+    @property
+    def frequencies_hz(self) -> list[float]:
+        """Observer mode frequencies [Hz] ([] when the file has none)."""
+        return list(self.meta.get("frequencies_hz") or [])
+
+    @property
+    def stability(self) -> dict:
+        """The design's stability verdicts ({} when the file has none)."""
+        return self.meta.get("stability", {})
+
+    @property
+    def kalman_solver(self) -> str:
+        """The Riccati solver the observer gain came from: "scipy", "doubling" ("" if not recorded)."""
+        return str(self.meta.get("kalman_solver", ""))
 
     @property
     def n_windows(self) -> int:
@@ -113,12 +188,9 @@ class RuntimeDesign:
         for name, a in (("A", A), ("B", B), ("C", C), ("L", L), ("K", K), ("clamp", clamp)):
             if a.dtype.kind != "f" or not np.all(np.isfinite(a)):
                 raise bad(f"array {name} must be finite floats")
-        S = A.shape[0] if A.ndim == 2 else -1
-        ok = (A.ndim == 2 and A.shape == (S, S) and B.ndim == 2 and B.shape[0] == S and C.ndim == 2
-              and C.shape[1] == S and L.shape == (S, C.shape[0]) and K.ndim == 3 and K.shape[1:] == (B.shape[1], S)
-              and clamp.shape == (B.shape[1],))
-        if not ok:
-            raise bad("array shapes are inconsistent")
+        if why := _shape_problem(A, B, C, L, K, clamp):
+            raise bad(f"array shapes are inconsistent: {why}")
+        S = A.shape[0]
         if S > MAX_STATES or C.shape[0] > MAX_CHANNELS or B.shape[1] > MAX_CHANNELS or K.shape[0] > MAX_WINDOWS:
             raise bad(f"too large: {S} states (at most {MAX_STATES}), {C.shape[0]} sensors and {B.shape[1]} "
                       f"actuators (at most {MAX_CHANNELS} each), {K.shape[0]} windows (at most {MAX_WINDOWS})")
@@ -133,6 +205,27 @@ class RuntimeDesign:
         _check_meta(meta, C.shape[0], B.shape[1], bad)
         return cls(A.astype(float), B.astype(float), C.astype(float), L.astype(float), K.astype(float),
                    clamp.astype(float), iv, meta)
+
+
+def _shape_problem(A, B, C, L, K, clamp) -> str:
+    """The first array whose shape disagrees with the others, named with what it should be ("" if
+    none): A (S, S), B (S, m), C (p, S), L (S, p), K (W, m, S), clamp (m,)."""
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        return f"A is {A.shape}, must be square (S, S)"
+    S = A.shape[0]
+    if B.ndim != 2 or B.shape[0] != S:
+        return f"B is {B.shape}, must be (S, m) = ({S}, m)"
+    m = B.shape[1]
+    if C.ndim != 2 or C.shape[1] != S:
+        return f"C is {C.shape}, must be (p, S) = (p, {S})"
+    p = C.shape[0]
+    if L.shape != (S, p):
+        return f"L is {L.shape}, must be (S, p) = ({S}, {p})"
+    if K.ndim != 3 or K.shape[1:] != (m, S):
+        return f"K is {K.shape}, must be (W, m, S) = (W, {m}, {S})"
+    if clamp.shape != (m,):
+        return f"clamp is {clamp.shape}, must be (m,) = ({m},)"
+    return ""
 
 
 def _check_meta(meta: dict, p: int, m: int, bad) -> None:

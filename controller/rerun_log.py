@@ -196,11 +196,10 @@ class RingLog:
     @classmethod
     def for_design(cls, d, **kw) -> "RingLog":
         """A log labelled from a design's metadata (sensor kinds and places, actuator elements)."""
-        meta = d.meta
-        kinds = list(meta["sensor_kinds"])
+        kinds = d.sensor_kinds
         return cls(d.n_inputs, d.n_states, d.n_outputs, sensor_kinds=kinds,
-                   sensor_names=[_sensor_label(k, p) for k, p in zip(kinds, meta["sensor_places"])],
-                   output_names=[f"el. {e}" for e in meta["actuator_elements"]], period_s=d.dt, **kw)
+                   sensor_names=[_sensor_label(k, p) for k, p in zip(kinds, d.sensor_places)],
+                   output_names=[f"el. {e}" for e in d.actuator_elements], period_s=d.dt, **kw)
 
     def _spawn_or_fallback(self, bp) -> str:
         """Spawn a viewer; with no display (or no viewer) write ``piezohil-<id>.rrd`` instead."""

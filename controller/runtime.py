@@ -156,13 +156,13 @@ def check_handshake(d: RuntimeDesign, hs: Handshake, tol: float = 0.01) -> list[
     if len(hs.inputs) != d.n_inputs:
         out.append(f"amplifier has {len(hs.inputs)} input(s), the rig {d.n_inputs} sensor(s)")
     else:
-        for i, (ch, k, fs) in enumerate(zip(hs.inputs, d.meta["sensor_kinds"], d.meta["sensor_full_scale"])):
+        for i, (ch, k, fs) in enumerate(zip(hs.inputs, d.sensor_kinds, d.sensor_full_scale)):
             if int(ch.kind) != SENSOR_KINDS[k]:
                 out.append(f"input {i + 1}: amplifier reports kind {int(ch.kind)}, the rig a {k} sensor")
             elif float32(ch.full_scale) != float32(fs):  # equal as the wire carries them
                 out.append(f"input {i + 1}: full scale {ch.full_scale:.9g}, the rig {fs:.9g}")
-    if hs.rate_hz != d.meta["rate_hz"]:
-        out.append(f"amplifier samples at {hs.rate_hz} Hz, the design is for {d.meta['rate_hz']:g} Hz")
+    if hs.rate_hz != d.rate_hz:
+        out.append(f"amplifier samples at {hs.rate_hz} Hz, the design is for {d.rate_hz:g} Hz")
     if hs.watchdog_ms * 1e-3 < MIN_WATCHDOG_PERIODS * d.dt:
         out.append(f"the amplifier's watchdog ({hs.watchdog_ms} ms) is shorter than {MIN_WATCHDOG_PERIODS} "
                    f"loop periods ({MIN_WATCHDOG_PERIODS * d.dt * 1e3:g} ms)")

@@ -69,15 +69,15 @@ def dare_doubling(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, it
     return Hk
 
 
-def kalman_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, Rn: np.ndarray) -> np.ndarray:
+def kalman_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, Rn: np.ndarray) -> tuple[np.ndarray, str]:
     """Steady-state Kalman filter gain ``L = P C^T (C P C^T + Rn)^-1`` of the measurement update,
-    with ``P`` the predicted covariance of the discrete Riccati equation (scipy's solver, or the
-    doubling algorithm where scipy's reordering fails)."""
+    with ``P`` the predicted covariance of the discrete Riccati equation, and the solver that gave
+    ``P``: "scipy" (its QZ solver), or "doubling" where scipy's reordering fails."""
     try:
-        P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, Rn)
+        P, solver = scipy.linalg.solve_discrete_are(A.T, C.T, Q, Rn), "scipy"
     except (ValueError, np.linalg.LinAlgError):
-        P = dare_doubling(A.T, C.T, Q, Rn)
-    return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
+        P, solver = dare_doubling(A.T, C.T, Q, Rn), "doubling"
+    return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn), solver
 
 
 def closed_loop_step(Ap, Bp, Cp, d: RuntimeDesign, w: int, late: int = 0, hold: bool = False) -> np.ndarray:
@@ -240,6 +240,12 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     if not rig.sensors:
         raise laws.DesignError("the rig has no sensors: the observer needs at least one [[sensor]]")
     ob = rig.observer_config
+    from plant_emulator.beam import build as build_beam, voltage_clamp
+
+    beam = build_beam(rig.beam)  # once per design: moments per volt, the clamp, the amplifier
+    mpv = beam.moment_per_volt.astype(float)
+    vlim = voltage_clamp(beam.voltage_limits, rig.limits.voltage)
+    amplifier = _amplifier(rig, rate, beam)  # what its handshake must say (DBC, checks)
     # --- the design model (commissioning, issue 11): one ModalModel type, FE or identified.
     design = _design_model(rig, model)
     m = design.Bv.shape[1]
@@ -281,7 +287,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     else:
         rn = np.array([s.noise**2 + s.resolution**2 / 12 for s in rig.sensors])
         rn = np.where(rn > 0, rn, (1e-6 * np.array([s.full_scale for s in rig.sensors])) ** 2)
-    L = kalman_gain(A, C, Q, np.diag(rn))
+    L, solver = kalman_gain(A, C, Q, np.diag(rn))
 
     design_d = design.with_damping(zeta) if design.source.get("kind") == "fe" else design
     Ap, Bp, Cp = model_matrices(design_d, dt)
@@ -296,19 +302,14 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
         else:
             rows = gains.feedback_rows(design.omega[:n_c], R)
-        Bm = Bv[:n_c] / _mpv(rig)  # modal input per unit moment
+        Bm = Bv[:n_c] / mpv  # modal input per unit moment
         law = laws.design(rig.control.law, design.omega[:n_c], Bm, R, dt, skip_singular=skip_singular, rows=rows)
-        mpv = _mpv(rig)
         W = len(law.windows)
         K = np.zeros((W, m, 2 * n_o))
         for i, win in enumerate(law.windows):
             Kv = win.K / mpv[:, None]  # moments -> volts
             K[i, :, :n_c] = Kv[:, :n_c]
             K[i, :, n_o:n_o + n_c] = Kv[:, n_c:]
-        from plant_emulator.beam import build as build_beam, voltage_clamp
-
-        vlim = voltage_clamp(build_beam(rig.beam).voltage_limits, rig.limits.voltage)
-
         meta = {
             "rig": rig.name, "rig_source": rig.source, "rate_hz": rate, "dt": dt, "law": rig.control.law,
             "weighting": R, "gains": ob.gains, "late_samples": late_max, "control_modes": n_c, "observer_modes": n_o,
@@ -321,13 +322,14 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             "sensor_kinds": [s.kind for s in rig.sensors],
             "sensor_full_scale": [s.full_scale for s in rig.sensors],
             "sensor_places": [s.element if s.kind == "strain" else s.node for s in rig.sensors],
-            "process_noise": q, "measurement_noise": rn.tolist(),
+            "process_noise": q, "measurement_noise": rn.tolist(), "kalman_solver": solver,
             "node_id": rig.link.node_id, "loss_periods": rig.link.loss_periods,
             "excitation": {"node": rig.excitation_node, "amplitude": rig.excitation.amplitude,
                            "duration": rig.excitation.duration},
         }
-        meta["amplifier"] = _amplifier(rig, rate)  # what its handshake must say (DBC, checks)
-        d = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
+        meta["amplifier"] = amplifier
+        # The interval scan passes each candidate explicitly; this probe's own interval is unused.
+        probe = RuntimeDesign(A, B, C, L, K, vlim, 1, meta)
 
         # Interval: among whole-step intervals whose loop on the whole design plant has no growing
         # mode, the one whose controlled modes decay fastest in the worst of the timings: nominal,
@@ -336,10 +338,6 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
         # to that, and a one-step interval aliases with a missed-cycle cadence: every command then
         # comes from one window). Modes the law never controls stay undamped in an undamped design
         # model, radius exactly 1: "no growing mode" is radius <= 1 + 1e-9.
-        ctl = design_d.truncated(n_c)
-        Ac, Bc, Cc = model_matrices(ctl, dt)
-        cycle = lambda c: c * W * dt  # noqa: E731
-        rate_of = lambda r, c: -np.log(max(r, 1e-300)) / cycle(c)  # noqa: E731
         if W == 1:
             best = 1
         elif interval_steps:
@@ -350,20 +348,19 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             scan = {}
             for c in cands:
                 c = int(c)
-                ra = closed_loop_radius(Ap, Bp, Cp, d, c)
-                worst = worst_controlled_rate(Ap, Bp, Cp, d, design_d.omega, n_c, late_max, c)
+                ra = closed_loop_radius(Ap, Bp, Cp, probe, c)
+                worst = worst_controlled_rate(Ap, Bp, Cp, probe, design_d.omega, n_c, late_max, c)
                 scan[c] = (ra, worst)
             # Prefer intervals where no mode of the whole plant grows in any of the timings.
             held = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL and v[1] > 0
-                    and all(closed_loop_radius(Ap, Bp, Cp, d, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1))]
+                    and all(closed_loop_radius(Ap, Bp, Cp, probe, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1))]
             ok = held or [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
             best = max(ok, key=lambda c: scan[c][1])
-            d.meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
-                                       for c, v in scan.items()}
-        d.interval_steps = best
-        d.meta["interval_steps"] = best
-        d.meta["interval_s"] = best * dt
-        return d
+            meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
+                                     for c, v in scan.items()}
+        meta["interval_steps"] = best
+        meta["interval_s"] = best * dt
+        return RuntimeDesign(A, B, C, L, K, vlim, best, meta)
 
     # With the default mode choice, the single-mode robust prediction is checked on the whole loop
     # (observer, time sharing, spillover): while some timing of 0..late_samples makes it grow, the
@@ -513,19 +510,13 @@ def _stability(Ap, Bp, Cp, Ac, Bc, Cc, d: RuntimeDesign, cycle_s: float) -> dict
             "robust_to_two_late_setpoints": bool(ra2 <= 1 + GROWTH_TOL and rc2 < 1)}
 
 
-def _mpv(rig: Rig) -> np.ndarray:
-    from plant_emulator.beam import build as build_beam
-
-    return build_beam(rig.beam).moment_per_volt.astype(float)
-
-
-def _amplifier(rig, rate: float) -> dict | None:
+def _amplifier(rig, rate: float, beam=None) -> dict | None:
     """The amplifier the rig describes at the loop rate (plant_emulator.wire), for the design file;
     None when the wire cannot carry it (a fractional rate): the emulator refuses such a rig anyway."""
     from plant_emulator.wire import describe
 
     try:
-        return describe(rig, rate).as_dict()
+        return describe(rig, rate, beam=beam).as_dict()
     except ValueError:
         return None
 

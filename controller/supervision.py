@@ -68,8 +68,9 @@ def slowest_period(A: np.ndarray, dt: float) -> float:
     return float(min(2 * np.pi * dt / ang.min(), MAX_PERIOD))
 
 
-def tolerated_late_samples(meta: dict) -> int:
-    s = meta.get("stability", {}).get("design", {})
+def tolerated_late_samples(stability: dict) -> int:
+    """Late setpoints in a row the design's loop is robust to, from its stability verdicts."""
+    s = stability.get("design", {})
     if s.get("robust_to_two_late_setpoints"):
         return 2
     return 1 if s.get("robust_to_late_setpoints") else 0
@@ -93,14 +94,14 @@ class Thresholds:
     @classmethod
     def derive(cls, d, clamp: list[float], loss_periods: int = 0) -> "Thresholds":
         dt = d.dt
-        f = d.meta.get("frequencies_hz") or []
+        f = d.frequencies_hz
         # The design's own lowest frequency when it states one (a mode above the Nyquist rate
         # aliases to a low frequency in A's eigenvalues); else from A.
         T1 = min(1.0 / float(f[0]), MAX_PERIOD) if f and float(f[0]) > 0 else slowest_period(d.A, dt)
         per = max(1, math.ceil(T1 / dt))
         win = WINDOW_PERIODS * per
-        loss = loss_periods or int(d.meta.get("loss_periods", 1000))
-        L = tolerated_late_samples(d.meta)
+        loss = loss_periods or d.loss_periods
+        L = tolerated_late_samples(d.stability)
         return cls(slowest_period_s=T1, window_cycles=win, clamped_limit=max(1, math.ceil(WINDOW_FRACTION * win)),
                    adc_limit=max(1, math.ceil(WINDOW_FRACTION * win)), growth_block=per,
                    growth_floor_v=GROWTH_FLOOR * min(clamp), overrun_block=max(round(OVERRUN_BLOCK / dt), loss),
@@ -128,7 +129,7 @@ class Supervisor:
         # dropped what did not fit, statuses with samples) samples and statuses resume together.
         self.status = Timeout(round(t.status_timeout_s / dt), ExitReason.STATUS_LOST,
                               "status from the amplifier", 0, dt, "samples received")
-        self._fs = [0.999 * float(f) for f in d.meta["sensor_full_scale"]]
+        self._fs = [0.999 * f for f in d.sensor_full_scale]
 
     def command(self, peak: float, clamped: bool):
         g = self.clamped

@@ -31,7 +31,7 @@ class SweepController(Controller):
                  full_scale=None):
         super().__init__(d, _SentLog(link, self), None, options or Options())
         self.law = law
-        fs = np.asarray(full_scale if full_scale is not None else d.meta["sensor_full_scale"], float)
+        fs = np.asarray(full_scale if full_scale is not None else d.sensor_full_scale, float)
         self._sat = fs * (1 - 1.5 / 32767)  # within 1.5 LSB of full scale: the ADC clipped
         self.reset(plan)
 

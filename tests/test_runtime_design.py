@@ -64,6 +64,27 @@ def test_design_file_with_wrong_shapes(tmp_path, design):
         rd.RuntimeDesign.load(nan.save(tmp_path / "y.npz"))
 
 
+@pytest.mark.parametrize("name", ["B", "C", "L", "K", "clamp"])
+def test_a_wrong_shape_is_named(tmp_path, design, name):
+    """The load error names the array whose shape disagrees, and the shape it should have."""
+    import dataclasses
+
+    a = getattr(design, name)
+    bad = dataclasses.replace(design, **{name: a[:-1] if name == "B" else a[..., :-1]})  # B[:, :-1] is K's fault
+    with pytest.raises(DesignFileError, match=rf"shapes are inconsistent: {name} is \("):
+        rd.RuntimeDesign.load(bad.save(tmp_path / "x.npz"))
+
+
+def test_design_records_its_solver_and_reads_typed(tmp_path, design):
+    """The Kalman solver used is recorded, and the typed views agree with the saved metadata."""
+    d = rd.RuntimeDesign.load(design.save(tmp_path / "d.npz"))
+    assert d.kalman_solver in ("scipy", "doubling")
+    assert d.meta["interval_steps"] == d.interval_steps
+    assert d.dt == d.meta["dt"] and d.rate_hz == d.meta["rate_hz"]
+    assert d.sensor_kinds == d.meta["sensor_kinds"] and d.node_id == d.meta["node_id"]
+    assert d.excitation.node == d.meta["excitation"]["node"]
+
+
 def test_control_refuses_a_bad_design_file(tmp_path, cli):
     p = tmp_path / "bad.npz"
     p.write_bytes(b"PK\x03\x04 not really")

@@ -61,7 +61,7 @@ def load_design(ref: str, rate: float | None):
 
 
 def stability_problem(d) -> str | None:
-    st = d.meta.get("stability", {})
+    st = d.stability
     for which in ("design", "truth"):
         s = st.get(which)
         if s is not None and not s.get("stable", False):
@@ -130,9 +130,8 @@ def run(args) -> int:
                          "it prints: --link serial:///dev/pts/N")
     from controller.commands.linkopen import link_capacity
 
-    amp = d.meta.get("amplifier") or {}
-    link_capacity(url, d.n_outputs, d.n_inputs, d.meta["rate_hz"], 1000.0 / amp.get("heartbeat_ms", 20))
-    link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)), args.faults)
+    link_capacity(url, d.n_outputs, d.n_inputs, d.rate_hz, 1000.0 / d.amplifier.get("heartbeat_ms", 20))
+    link = open_cli_link(url, "controller", d.node_id, args.faults)
     log = None
     if args.rrd or args.spawn_viewer:
         from controller.rerun_log import RingLog
@@ -169,9 +168,9 @@ def run(args) -> int:
             return _refused(refused, args.json, ctl.reason)
         on_start = None
         if args.impulse:
-            ex = d.meta["excitation"]
-            on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex["node"], amplitude=args.impulse,  # noqa: E731
-                                           duration=ex["duration"])
+            ex = d.excitation
+            on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex.node, amplitude=args.impulse,  # noqa: E731
+                                           duration=ex.duration)
         if log is not None:
             log.event(f"arm; control {'off (--no-control)' if args.no_control else 'on'}")
         ctl.run(stop=lambda: bool(stopping), on_start=on_start)

@@ -115,12 +115,12 @@ def run(args) -> int:
     if url in ("pty", "auto"):
         raise UsageError("give the amplifier's link: the emulator's peer path (serial:///dev/pts/N) or a CAN URL")
     if args.control == "on":
-        st = d.meta.get("stability", {}).get("design", {})
+        st = d.stability.get("design", {})
         if not st.get("stable", False):
             raise UsageError("--control on: the design is not stable on its model; sweep with --control off")
         if not (0 < args.force_level <= 10 and 0.5 <= args.force_duration <= 60):
             raise UsageError("--force-level must be in (0, 10] N and --force-duration in [0.5, 60] s")
-    link = open_cli_link(url, "controller", int(d.meta.get("node_id", 1)))
+    link = open_cli_link(url, "controller", d.node_id)
     stopping: list[int] = []
     old = {s: signal.signal(s, lambda n, f: stopping.append(n)) for s in (signal.SIGINT, signal.SIGTERM)}
     runs = {}
@@ -135,7 +135,7 @@ def run(args) -> int:
         runs["voltage"] = (ctl, reason)
         if args.control == "on" and reason == "stopped" and not stopping:
             n = int(round(args.force_duration / d.dt))
-            ex = d.meta["excitation"]
+            ex = d.excitation
             cutoff = plan.band[1]
             for name, law in (("force_open", False), ("force_closed", True)):
                 c = SweepController(d, link, np.zeros((n, d.n_outputs)), runtime.Options(control=law), law=law)
@@ -143,7 +143,7 @@ def run(args) -> int:
                 # The force starts before arming, and the loop only once samples flow again: the
                 # emulator builds its noise filter on the first RANDOM (scipy import and design), a
                 # stall longer than the loop's first-sample wait.
-                c.command(CommandCode.RANDOM, node=ex["node"], amplitude=args.force_level, frequency=cutoff,
+                c.command(CommandCode.RANDOM, node=ex.node, amplitude=args.force_level, frequency=cutoff,
                           duration=min(65.0, args.force_duration + 3.0))
                 if not wait_for_samples(link, 5.0):
                     runs[name] = (c, "link_loss")
@@ -202,7 +202,7 @@ def run(args) -> int:
                          "rms": np.sqrt(np.nanmean(r["y"][skip:] ** 2, axis=0)).tolist(),
                          "max_sent_v": runs[name][0].stats.max_sent_v}
         out["force"] = {"kind": "random", "rms_n": args.force_level, "cutoff_hz": plan.band[1],
-                        "node": d.meta["excitation"]["node"]}
+                        "node": d.excitation.node}
     meta = json.dumps({"format": "piezohil-sweep", "version": 1, **out})
     with open(args.output, "wb") as fh:
         np.savez(fh, **arrays, meta=np.frombuffer(meta.encode(), np.uint8))
