@@ -88,7 +88,7 @@ def test_controller_refuses_an_amplifier_of_another_version_by_name():
     class D:  # only what check_handshake reads
         n_outputs, n_inputs, dt = 1, 0, 2e-4
         clamp = [100.0]
-        meta = {"sensor_kinds": [], "sensor_full_scale": [], "rate_hz": 5000}
+        sensor_kinds, sensor_full_scale, rate_hz = [], [], 5000
 
     hs = Handshake((OutputChannel(125.0, 100.0),), (), version=1)
     (problem,) = check_handshake(D, hs)
@@ -201,7 +201,7 @@ def test_cli_amp_and_control_on_a_faulted_amplifier(damped_rig, cli, tmp_path):
 
 
 def test_mirrored_constants_agree():
-    """safety.py and emulator.py mirror wire constants to stay link-free; they must not drift."""
+    """safety.py and emulator.py take the wire constants from firmware_protocol; heartbeat = DBC."""
     from controller import runtime
     from firmware_protocol import capacity, dbc, layout, messages
     from plant_emulator import emulator, safety
