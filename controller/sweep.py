@@ -35,7 +35,7 @@ class SweepController(Controller):
             # An open-loop excitation is not feedback: its ramp must not read as a growing loop (the
             # growth guard is off; the clamp, ADC, overrun, status and amplifier guards stay on).
             self.law.feedback = False
-        fs = np.asarray(full_scale if full_scale is not None else d.meta["sensor_full_scale"], float)
+        fs = np.asarray(full_scale if full_scale is not None else d.sensor_full_scale, float)
         self._sat = fs * (1 - 1.5 / 32767)  # within 1.5 LSB of full scale: the ADC clipped
         self.reset(plan)
 
