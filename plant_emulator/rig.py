@@ -22,6 +22,8 @@ else:  # pragma: no cover
 from . import materials
 from .beam import Actuator, BeamSpec, Segment, Support, DOF_NAMES
 from .materials import Material
+from . import rig_schema as _schema
+from .rig_schema import REQUIRED, RigError, Spec, Table, _range, spec
 
 
 # Bounds on every number that sizes memory or time, or that goes on the wire (the handshake
@@ -39,51 +41,69 @@ MAX_HORIZON_S = 100.0  #: offline horizon, s
 MAX_CLAMP_V = 1e6  #: an actuator's voltage clamp, V (the paper's 4.2 mm Kynar reaches 126 kV; float32 on the wire)
 
 
-class RigError(ValueError):
-    """A rig file problem: ``source`` (file or rig name), ``field`` (dotted path), ``problem``."""
-
-    def __init__(self, source: str, field: str, problem: str):
-        self.source, self.field, self.problem = source, field, problem
-        where = f"{source}: " if source else ""
-        at = f"field '{field}': " if field else ""
-        super().__init__(f"{where}{at}{problem}")
-
+# --------------------------------------------------------------------------- the schema
 
 @dataclass(frozen=True)
-class Sensor:
+class Sensor(Table):
     """A strain gauge on an element (``kind="strain"``, surface strain from the element's mean
     curvature at ``surface`` "top" or "bottom" of the host) or a displacement sensor at a node
     (``kind="displacement"``, reads y [m]). ``noise`` is the RMS noise and ``resolution`` the
     ADC step, both in the reading's unit (m/m or m); ``full_scale`` the ADC range (+/-)."""
 
-    kind: str
-    element: int | None = None
-    node: int | None = None
-    surface: str = "bottom"
-    noise: float = 0.0
-    resolution: float = 0.0
-    full_scale: float = 0.0
+    TABLE = "sensor"
+    kind: str = spec(str, choices=("strain", "displacement"),
+                     doc="a strain gauge on an element's host surface, or y at a node")
+    element: int | None = spec(int, None, doc="the element of a strain gauge (1..elements)")
+    node: int | None = spec(int, None, doc="the node of a displacement sensor (1..nodes)")
+    # The full scale travels as float32 in the handshake and sets the int16 gain 32767 / fs:
+    # 1e-12..10 (m/m or m) is every physical strain gauge or displacement sensor, well inside.
+    full_scale: float = spec(float, 1e-3, positive=True, lo=1e-12, hi=10.0, unit="(m/m or m)",
+                             doc="ADC range +/- in the reading's unit (1e-3: 1000 microstrain or 1 mm)")
+    surface: str = spec(str, "bottom", choices=("top", "bottom"), doc="host surface of a strain gauge")
+    noise: float = spec(float, 0.0, nonneg=True, note="at most the full scale",
+                        doc="RMS noise in the reading's unit")
+    resolution: float = spec(float, 0.0, nonneg=True, note="at most the full scale",
+                             doc="ADC step in the reading's unit")
+
+    def _check(self) -> None:
+        if self.kind == "strain":
+            if self.element is None:
+                raise self._fail("element", "missing (required)")
+            if self.node is not None:
+                raise self._fail("node", "a strain sensor sits on an element: give 'element', not 'node'")
+        else:
+            if self.node is None:
+                raise self._fail("node", "missing (required)")
+            if self.element is not None:
+                raise self._fail("element", "a displacement sensor sits at a node: give 'node', not 'element'")
+        for key in ("noise", "resolution"):
+            v = getattr(self, key)
+            if v > self.full_scale:
+                raise self._fail(key, f"must be {_range(None, self.full_scale, '(at most the full scale)')}, got {v!r}")
 
 
 @dataclass(frozen=True)
-class Excitation:
+class Excitation(Table):
     """External load at ``node``: ``kind`` "none", "impulse" (``amplitude`` N for ``duration``
     s), "sine" (``amplitude`` N at ``frequency`` Hz), "chirp" (``frequency`` to
     ``frequency_end`` Hz over ``duration`` s) or "random" (band-limited to ``frequency`` Hz,
     RMS ``amplitude`` N); starting at ``start`` s."""
 
-    kind: str = "impulse"
-    node: int = 0  # unset: the loader fills in the last node (the tip)
-    amplitude: float = 0.1
-    duration: float = 1e-3
-    frequency: float = 100.0
-    frequency_end: float = 1000.0
-    start: float = 0.0
-    seed: int = 0
+    TABLE = "excitation"
+    kind: str = spec(str, "impulse", choices=("none", "impulse", "sine", "chirp", "random"), doc="the load's shape")
+    # 0 (unset) is the tip: the loader fills in the last node and checks the number against the beam
+    node: int = spec(int, 0, note="1..nodes; unset = the tip", doc="where the load acts")
+    amplitude: float = spec(float, 0.1, lo=-1e4, hi=1e4, unit="N", doc="peak (impulse, sine, chirp) or RMS (random) force")
+    duration: float = spec(float, 1e-3, positive=True, lo=1e-6, hi=3600.0, unit="s", doc="impulse length, chirp sweep time")
+    frequency: float = spec(float, 100.0, positive=True, lo=1e-3, hi=1e6, unit="Hz",
+                            doc="sine frequency, chirp start, random band limit")
+    frequency_end: float = spec(float, 1000.0, positive=True, lo=1e-3, hi=1e6, unit="Hz", doc="chirp end")
+    start: float = spec(float, 0.0, nonneg=True, hi=3600.0, unit="s", doc="when the load starts")
+    seed: int = spec(int, 0, doc="of the random load")
 
 
 @dataclass(frozen=True)
-class Control:
+class Control(Table):
     """Controller settings. ``law``: "mimsc", "imsc" or "pinv". ``weighting`` is R.
     ``modes``: how many modes the controller models (0 = all). ``time_sharing_interval`` [s]
     (0 = one control step). ``rate`` [Hz] of the runtime loop; ``step`` [s] of the offline
@@ -92,43 +112,71 @@ class Control:
     kept in the offline plant (0 = all; the exact discretisation needs no small step for the stiff
     ones, so truncating only saves time)."""
 
-    law: str = "mimsc"
-    weighting: float = 50.0
-    modes: int = 0
-    time_sharing_interval: float = 0.0
-    rate: float = 5000.0
-    step: float = 0.0
-    horizon: float = 0.2
-    damping: float = 0.0
-    plant_modes: int = 0
-    enabled: bool = True
+    TABLE = "control"
+    law: str = spec(str, "mimsc", choices=("mimsc", "imsc", "pinv"), doc="the control law")
+    weighting: float = spec(float, 50.0, positive=True, lo=1e-6, hi=1e6, doc="R, the control weighting")
+    modes: int = spec(int, 0, nonneg=True, note="at most the beam's free DOFs",
+                      doc="modes the offline design models (0 = all)")
+    time_sharing_interval: float = spec(float, 0.0, nonneg=True, hi=10.0, unit="s",
+                                        doc="offline time-sharing interval (0 = one control step)")
+    rate: float = spec(float, 5000.0, positive=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz",
+                       note="a whole number", doc="the runtime loop rate")
+    step: float = spec(float, 0.0, nonneg=True, lo=1e-8, hi=1.0, unit="s", zero_ok=True,
+                       note="at most the horizon", doc="offline simulation step (0 = eq. 29)")
+    horizon: float = spec(float, 0.2, positive=True, lo=1e-3, hi=MAX_HORIZON_S, unit="s",
+                          doc="offline simulation and indices")
+    damping: float = spec(float, 0.0, nonneg=True, note="below 1", doc="modal damping ratio of the offline plant")
+    plant_modes: int = spec(int, 0, nonneg=True, note="0 or at least modes",
+                            doc="FE modes kept in the offline plant (0 = all)")
+    enabled: bool = spec(bool, True, doc="false: no control law (an open-loop run)")
+
+    def _check(self) -> None:
+        if not float(self.rate).is_integer():
+            raise self._fail("rate", f"must be a whole number of Hz (the handshake carries it so), got {self.rate!r}")
+        if self.step and self.step > self.horizon:
+            raise self._fail("step", f"must not exceed the horizon ({self.horizon:g} s), got {self.step!r}")
+        if self.plant_modes and self.modes and self.plant_modes < self.modes:
+            raise self._fail("plant_modes", f"must be at least control.modes ({self.modes}) or 0 (all)")
+        if self.damping >= 1:
+            raise self._fail("damping", f"modal damping ratio must be below 1, got {self.damping}")
 
 
 @dataclass(frozen=True)
-class Limits:
+class Limits(Table):
     """Extra limits: ``voltage`` [V] caps every actuator below its material clamp (0 = none);
     ``slew_rate`` [V/s] of the amplifier (0 = unlimited)."""
 
-    voltage: float = 0.0
-    slew_rate: float = 0.0
+    TABLE = "limits"
+    voltage: float = spec(float, 0.0, nonneg=True, lo=1e-3, hi=MAX_CLAMP_V, unit="V", zero_ok=True,
+                          doc="caps every actuator below its material clamp (0 = none)")
+    slew_rate: float = spec(float, 0.0, nonneg=True, lo=1e-3, hi=1e12, unit="V/s", zero_ok=True,
+                            doc="of the amplifier (0 = unlimited)")
 
 
 @dataclass(frozen=True)
-class Link:
+class Link(Table):
     """How controller and amplifier talk: a link URL (see firmware_protocol) and node id.
     ``loss_periods``: loop periods without a sample before the controller declares the link lost
     and stops (1000 = 0.2 s at 5 kHz). ``watchdog`` [s]: the amplifier drives 0 V and faults when
     no valid setpoint arrives within it (0.2 s). Both defaults are generous, for a shared,
     non-real-time host that stalls for tens of milliseconds; tighten them on a real-time one."""
 
-    url: str = "auto"
-    node_id: int = 1
-    loss_periods: int = 1000
-    watchdog: float = 0.2
+    TABLE = "link"
+    url: str = spec(str, "auto", doc="a link URL (pty, can://..., serial://..., auto)")
+    node_id: int = spec(int, 1, note="0..15", doc="the amplifier's node id")
+    loss_periods: int = spec(int, 1000, positive=True, lo=LOSS_PERIODS[0], hi=LOSS_PERIODS[1], unit="periods",
+                             note=f"at most {MAX_LOSS_S:g} s at the loop rate",
+                             doc="periods without a sample before the controller stops")
+    watchdog: float = spec(float, 0.2, positive=True, lo=WATCHDOG_S[0], hi=WATCHDOG_S[1], unit="s",
+                           doc="without a valid setpoint the amplifier drives 0 V and faults")
+
+    def _check(self) -> None:
+        if not 0 <= self.node_id <= 15:
+            raise self._fail("node_id", f"must be in 0..15, got {self.node_id}")
 
 
 @dataclass(frozen=True)
-class EmulatorConfig:
+class EmulatorConfig(Table):
     """The ``[emulator]`` table: how the plant emulator's truth model and amplifier differ from
     the design model. ``refine``: split every element into this many (>= 1). ``mass_matrix``:
     "lumped" or "consistent" ("" = the beam's). ``damping``: modal damping ratio(s) in [0, 1),
@@ -140,23 +188,38 @@ class EmulatorConfig:
     setpoints older than this on arrival are rejected (0 = the link watchdog). ``seed`` of the
     sensor noise. ``output_full_scale`` [V] of setpoint scaling (0 = 1.25 x the clamp)."""
 
-    refine: int = 1
-    mass_matrix: str = ""
-    damping: tuple[float, ...] = (0.0,)
-    stiffness_error: float = 0.0
-    mass_error: float = 0.0
-    modes: int = 0
-    rate: float = 0.0
-    bandwidth: float = 0.0
-    slew_rate: float = -1.0
-    heartbeat: float = 50.0
-    stale: float = 0.0
-    seed: int = 0
-    output_full_scale: float = 0.0
+    TABLE = "emulator"
+    refine: int = spec(int, 1, positive=True, note=f"at most 200; elements x refine at most {MAX_TRUTH_ELEMENTS}",
+                       doc="split every element into this many")
+    mass_matrix: str = spec(str, "", choices=("", "lumped", "consistent"), doc='"" = the beam\'s')
+    damping: tuple[float, ...] = spec("ratios", (0.0,), doc="modal damping ratio, or a list for modes 1..")
+    stiffness_error: float = spec(float, 0.0, hi=10.0, note="above -1", doc="relative error on K")
+    mass_error: float = spec(float, 0.0, hi=10.0, note="above -1", doc="relative error on M")
+    modes: int = spec(int, 0, nonneg=True, note="at most the truth model's DOFs", doc="truth modes kept (0 = all)")
+    rate: float = spec(float, 0.0, nonneg=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz", zero_ok=True,
+                       note="a whole number", doc="of the emulator (0 = the control rate)")
+    bandwidth: float = spec(float, 0.0, nonneg=True, lo=1e-3, hi=1e7, unit="Hz", zero_ok=True,
+                            doc="amplifier -3 dB (0 = unlimited)")
+    slew_rate: float = spec(float, -1.0, hi=1e12, unit="V/s", doc="negative = the [limits] one")
+    heartbeat: float = spec(float, 50.0, positive=True, lo=0.1, hi=1000.0, unit="Hz", doc="of Status messages")
+    stale: float = spec(float, 0.0, nonneg=True, lo=1e-4, hi=WATCHDOG_S[1], unit="s", zero_ok=True,
+                        doc="setpoints older on arrival are rejected (0 = the watchdog)")
+    seed: int = spec(int, 0, lo=0, hi=2**63 - 1, doc="of the sensor noise")
+    output_full_scale: float = spec(float, 0.0, nonneg=True, lo=1e-3, hi=10 * MAX_CLAMP_V, unit="V", zero_ok=True,
+                                    note="above every clamp", doc="of setpoint scaling (0 = 1.25 x the clamp)")
+
+    def _check(self) -> None:
+        if self.rate and not float(self.rate).is_integer():
+            raise self._fail("rate", f"must be a whole number of Hz, got {self.rate!r}")
+        for key in ("stiffness_error", "mass_error"):
+            if not getattr(self, key) > -1.0:
+                raise self._fail(key, f"a relative error must be in (-1, 10], got {getattr(self, key)!r}")
+        if self.refine > 200:
+            raise self._fail("refine", f"at most 200, got {self.refine}")
 
 
 @dataclass(frozen=True)
-class ObserverConfig:
+class ObserverConfig(Table):
     """The ``[observer]`` table of the runtime controller's modal Kalman filter. ``modes``: modes
     the observer models (0 = every design mode when there are at most 20, else those below half
     the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = chosen by the
@@ -171,17 +234,26 @@ class ObserverConfig:
     qualify, and on a loaded host that 3-mode design at 5 kHz was driven to the clamp in demo runs
     where the 3-sample one never was, docs/RUNTIME_MODES.md)."""
 
-    modes: int = 0
-    control_modes: int = 0
-    process_noise: float = 1e-4
-    measurement_noise: float = 0.0
-    gains: str = "robust"
-    late_samples: int = 3
+    TABLE = "observer"
+    modes: int = spec(int, 0, nonneg=True, note="at most the beam's free DOFs",
+                      doc="modes it models (0 = all design modes up to 20, else those below rate/2)")
+    control_modes: int = spec(int, 0, nonneg=True, note="at most the beam's free DOFs",
+                              doc="modes the law controls (0 = chosen by the gains, at least one per actuator)")
+    process_noise: float = spec(float, 1e-4, positive=True, lo=1e-12, hi=1e6,
+                                doc="modal force intensity, N/sqrt(kg) per sqrt(Hz)")
+    measurement_noise: float = spec(float, 0.0, nonneg=True, lo=1e-15, hi=10.0, unit="(m/m or m)", zero_ok=True,
+                                    doc="RMS (0 = from each sensor's noise and resolution)")
+    gains: str = spec(str, "robust", choices=("robust", "discrete", "continuous"),
+                      doc="robust to late_samples late setpoints, the sampled LQR, or the paper's eqs. 22-23")
+    late_samples: int = spec(int, 3, choices=(0, 1, 2, 3),
+                             doc="setpoint delay beyond the predicted sample the design tolerates")
 
 
 @dataclass
 class Rig:
-    """A loaded, validated rig."""
+    """A loaded, validated rig. ``emulator_config`` and ``observer_config`` are the ``[emulator]``
+    and ``[observer]`` tables, validated once, defaults filled in; ``tables`` names the optional
+    tables the file gave."""
 
     name: str
     description: str
@@ -192,14 +264,14 @@ class Rig:
     control: Control = field(default_factory=Control)
     limits: Limits = field(default_factory=Limits)
     link: Link = field(default_factory=Link)
-    emulator: dict = field(default_factory=dict)
-    observer: dict = field(default_factory=dict)
+    emulator_config: EmulatorConfig = field(default_factory=EmulatorConfig)
+    observer_config: ObserverConfig = field(default_factory=ObserverConfig)
+    tables: frozenset[str] = frozenset()
 
     @property
-    def observer_config(self) -> ObserverConfig:
-        return _observer_config(_Reader(self.source), self.observer)
-    #: the ``[emulator]`` table validated, defaults filled in (``emulator`` keeps it raw)
-    emulator_config: EmulatorConfig = field(default_factory=EmulatorConfig)
+    def emulator(self) -> EmulatorConfig | None:
+        """The ``[emulator]`` table if the file gave one (the truth model differs from the design)."""
+        return self.emulator_config if "emulator" in self.tables else None
 
     @property
     def n_nodes(self) -> int:
@@ -215,6 +287,8 @@ class Rig:
             return m.to_dict()
 
         b = self.beam
+        em = asdict(self.emulator_config)
+        em["damping"] = list(em["damping"]) if len(em["damping"]) > 1 else em["damping"][0]
         return {
             "rig": {"name": self.name, "description": self.description, "source": self.source},
             "beam": {
@@ -235,23 +309,63 @@ class Rig:
             "control": asdict(self.control),
             "limits": asdict(self.limits),
             "link": asdict(self.link),
-            "emulator": dict(self.emulator),
-            "observer": dict(self.observer),
+            "emulator": em,
+            "observer": asdict(self.observer_config),
         }
 
 
-# --------------------------------------------------------------------------- validation helpers
+# The tables that build beam.py's BeamSpec (its dataclasses carry no validation of their own): their
+# fields' specs, read by the loader below, and documented with the rest.
+RIG_FIELDS = {
+    "name": Spec(str, "", doc="the rig's name (unset: the file's stem)"),
+    "description": Spec(str, "", doc="one line"),
+}
+BEAM_FIELDS = {
+    "width": Spec(float, positive=True, lo=1e-6, hi=10.0, unit="m", doc="common to all segments"),
+    "mass_matrix": Spec(str, "consistent", choices=("lumped", "consistent"), doc='"lumped" is the paper\'s'),
+}
+SEGMENT_FIELDS = {
+    "length": Spec(float, positive=True, lo=1e-6, hi=100.0, unit="m", doc="one [[beam.segment]] per step, from node 1 outwards"),
+    "thickness": Spec(float, positive=True, lo=1e-7, hi=1.0, unit="m", doc="of the host"),
+    "material": Spec(str, note="a built-in name or an inline table", doc="see [material] below"),
+    "elements": Spec(int, 1, positive=True, hi=MAX_ELEMENTS, note=f"their sum at most {MAX_ELEMENTS}",
+                     doc="FE elements of the segment"),
+}
+SUPPORT_FIELDS = {
+    "node": Spec(int, note="1..nodes", doc="the supported node"),
+    "fix": Spec(list, ["y", "theta"], note='a non-empty list of "y" and "theta"',
+                doc="the restrained DOFs; two tables on one node add up"),
+}
+ACTUATOR_FIELDS = {
+    "element": Spec(int, note="1..elements, one actuator each", doc="the element the piezo layer covers"),
+    "material": Spec(str, note="piezo-electric, with max_field or tensile_strength", doc="a built-in name or an inline table"),
+    "thickness": Spec(float, positive=True, lo=1e-7, hi=0.1, unit="m", doc="of the piezo layer"),
+}
+MATERIAL_FIELDS = {  # an inline material table
+    "name": Spec(str, "custom", doc="for messages and the export"),
+    "youngs_modulus": Spec(float, positive=True, lo=1e3, hi=1e13, unit="Pa", doc="E"),
+    "density": Spec(float, positive=True, lo=1.0, hi=1e5, unit="kg/m^3", doc="rho"),
+    "d31": Spec(float, 0.0, lo=-1e-6, hi=1e-6, unit="m/V", doc="piezo-electric constant (0 = not piezo)"),
+    "max_field": Spec(float, None, positive=True, lo=1.0, hi=1e10, unit="V/m", doc="the field limit of a piezo"),
+    "tensile_strength": Spec(float, None, positive=True, lo=1.0, hi=1e11, unit="Pa", doc="the strength limit"),
+    "tensile_strength_max": Spec(float, None, positive=True, lo=1.0, hi=1e11, unit="Pa", doc="the upper strength quoted"),
+}
 
-_TYPES = {float: "a number", int: "an integer", str: "a string", bool: "true or false",
-          list: "a list", dict: "a table"}
+
+def schema() -> list[tuple[str, dict[str, Spec]]]:
+    """Every table of a rig file with its fields' specs, in file order."""
+    return [("rig", RIG_FIELDS), ("beam", BEAM_FIELDS), ("beam.segment", SEGMENT_FIELDS),
+            ("support", SUPPORT_FIELDS), ("actuator", ACTUATOR_FIELDS), ("material", MATERIAL_FIELDS),
+            *((t.TABLE, t.schema()) for t in (Sensor, Excitation, Control, Limits, Link, ObserverConfig,
+                                              EmulatorConfig))]
 
 
-def _range(lo: float | None, hi: float | None, unit: str = "") -> str:
-    u = f" {unit}" if unit else ""
-    if lo is not None and hi is not None:
-        return f"in [{lo:g}, {hi:g}]{u}"
-    return f"at least {lo:g}{u}" if lo is not None else f"at most {hi:g}{u}"
+def schema_markdown() -> str:
+    """The README's rig-file reference, generated from :func:`schema`."""
+    return _schema.markdown(schema())
 
+
+# --------------------------------------------------------------------------- the loader
 
 class _Reader:
     def __init__(self, source: str):
@@ -278,47 +392,29 @@ class _Reader:
             raise self.fail(path, f"must be an array of tables ([[{path}]])")
         return val
 
-    def value(self, t: dict, key: str, path: str, typ: type, default: Any = ...,
-              positive: bool = False, nonneg: bool = False, choices: tuple | None = None,
-              lo: float | None = None, hi: float | None = None, unit: str = "", zero_ok: bool = False) -> Any:
-        """A typed field; ``lo``/``hi`` bound it (inclusive, in ``unit``), ``zero_ok`` lets 0 (an
-        "unset" default) pass the bounds."""
+    def read(self, t: dict, key: str, path: str, fields: dict[str, Spec], default: Any = ...) -> Any:
+        """Field ``key`` of table ``t`` at ``path``, checked against ``fields[key]`` (its default
+        unless ``default`` is given)."""
+        s = fields[key]
         p = f"{path}.{key}" if path else key
         if key not in t:
-            if default is ...:
+            d = s.default if default is ... else default
+            if d is REQUIRED:
                 raise self.fail(p, "missing (required)")
-            return default
-        v = t[key]
-        if typ is float:
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise self.fail(p, f"must be {_TYPES[float]}, got {v!r}")
-            v = float(v)
-            if not math.isfinite(v):
-                raise self.fail(p, f"must be finite, got {v!r}")
-        elif typ is int:
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise self.fail(p, f"must be {_TYPES[int]}, got {v!r}")
-        elif not isinstance(v, typ) or (typ is not bool and isinstance(v, bool)):
-            raise self.fail(p, f"must be {_TYPES.get(typ, typ.__name__)}, got {v!r}")
-        if positive and not v > 0:
-            raise self.fail(p, f"must be positive, got {v!r}")
-        if nonneg and v < 0:
-            raise self.fail(p, f"must not be negative, got {v!r}")
-        if choices is not None:
-            key_v = v.lower() if isinstance(v, str) else v
-            if key_v not in choices:
-                raise self.fail(p, f"must be one of {', '.join(map(str, choices))}; got {v!r}")
-            v = key_v
-        if (lo is not None or hi is not None) and not (zero_ok and v == 0):
-            if (lo is not None and v < lo) or (hi is not None and v > hi):
-                raise self.fail(p, f"must be {_range(lo, hi, unit)}{' (or 0)' if zero_ok else ''}, got {v!r}")
-        return v
+            return d
+        try:
+            return s.check(p, t[key])
+        except RigError as exc:
+            raise self.fail(exc.field, exc.problem) from None
 
-    def no_unknown(self, t: dict, known: set[str], path: str) -> None:
-        extra = sorted(set(t) - known)
+    def no_unknown(self, t: dict, known, path: str) -> None:
+        extra = sorted(set(t) - set(known))
         if extra:
             raise self.fail(f"{path}.{extra[0]}" if path else extra[0],
                             f"unknown key (known: {', '.join(sorted(known))})")
+
+    def entry(self, cls: type[Table], t: dict, path: str, **given: Any):
+        return cls.from_table(t, path, self.source, **given)
 
     def material(self, t: dict, key: str, path: str, piezo: bool) -> Material:
         p = f"{path}.{key}"
@@ -333,19 +429,8 @@ class _Reader:
                 raise self.fail(p, f"unknown material {v!r} (built in: {', '.join(known)}; "
                                    "or give an inline table)") from None
         elif isinstance(v, dict):
-            self.no_unknown(v, {"name", "youngs_modulus", "density", "d31", "max_field",
-                                "tensile_strength", "tensile_strength_max"}, p)
-            m = Material(
-                name=self.value(v, "name", p, str, "custom"),
-                youngs_modulus=self.value(v, "youngs_modulus", p, float, positive=True, lo=1e3, hi=1e13, unit="Pa"),
-                density=self.value(v, "density", p, float, positive=True, lo=1.0, hi=1e5, unit="kg/m^3"),
-                d31=self.value(v, "d31", p, float, 0.0, lo=-1e-6, hi=1e-6, unit="m/V"),
-                max_field=self.value(v, "max_field", p, float, None, positive=True, lo=1.0, hi=1e10, unit="V/m"),
-                tensile_strength=self.value(v, "tensile_strength", p, float, None, positive=True, lo=1.0, hi=1e11,
-                                            unit="Pa"),
-                tensile_strength_max=self.value(v, "tensile_strength_max", p, float, None, positive=True, lo=1.0,
-                                                hi=1e11, unit="Pa"),
-            )
+            self.no_unknown(v, MATERIAL_FIELDS, p)
+            m = Material(**{k: self.read(v, k, p, MATERIAL_FIELDS) for k in MATERIAL_FIELDS})
         else:
             raise self.fail(p, f"must be a material name or an inline table, got {v!r}")
         if piezo and not m.is_piezo:
@@ -366,26 +451,26 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     r.no_unknown(doc, _TOP, "")
 
     meta = r.table(doc, "rig", "rig")
-    r.no_unknown(meta, {"name", "description"}, "rig")
-    rig_name = r.value(meta, "name", "rig", str, name or Path(source).stem or "rig")
-    description = r.value(meta, "description", "rig", str, "")
+    r.no_unknown(meta, RIG_FIELDS, "rig")
+    rig_name = r.read(meta, "name", "rig", RIG_FIELDS, name or Path(source).stem or "rig")
+    description = r.read(meta, "description", "rig", RIG_FIELDS)
 
     beam = r.table(doc, "beam", "beam", required=True)
-    r.no_unknown(beam, {"width", "mass_matrix", "segment"}, "beam")
-    width = r.value(beam, "width", "beam", float, positive=True, lo=1e-6, hi=10.0, unit="m")
-    mass_matrix = r.value(beam, "mass_matrix", "beam", str, "consistent", choices=("lumped", "consistent"))
+    r.no_unknown(beam, {*BEAM_FIELDS, "segment"}, "beam")
+    width = r.read(beam, "width", "beam", BEAM_FIELDS)
+    mass_matrix = r.read(beam, "mass_matrix", "beam", BEAM_FIELDS)
     seg_tables = r.tables(beam, "segment", "beam.segment")
     if not seg_tables:
         raise r.fail("beam.segment", "missing: a beam needs at least one [[beam.segment]]")
     segments = []
     for i, s in enumerate(seg_tables, 1):
         p = f"beam.segment[{i}]"
-        r.no_unknown(s, {"length", "thickness", "material", "elements"}, p)
+        r.no_unknown(s, SEGMENT_FIELDS, p)
         segments.append(Segment(
-            length=r.value(s, "length", p, float, positive=True, lo=1e-6, hi=100.0, unit="m"),
-            thickness=r.value(s, "thickness", p, float, positive=True, lo=1e-7, hi=1.0, unit="m"),
+            length=r.read(s, "length", p, SEGMENT_FIELDS),
+            thickness=r.read(s, "thickness", p, SEGMENT_FIELDS),
             material=r.material(s, "material", p, piezo=False),
-            elements=r.value(s, "elements", p, int, 1, positive=True, hi=MAX_ELEMENTS),
+            elements=r.read(s, "elements", p, SEGMENT_FIELDS),
         ))
     n_el = sum(s.elements for s in segments)
     if n_el > MAX_ELEMENTS:
@@ -395,11 +480,11 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     supports = []
     for i, s in enumerate(r.tables(doc, "support", "support"), 1):
         p = f"support[{i}]"
-        r.no_unknown(s, {"node", "fix"}, p)
-        node = r.value(s, "node", p, int)
+        r.no_unknown(s, SUPPORT_FIELDS, p)
+        node = r.read(s, "node", p, SUPPORT_FIELDS)
         if not 1 <= node <= n_nodes:
             raise r.fail(f"{p}.node", f"node {node} does not exist (the beam has nodes 1..{n_nodes})")
-        fix = r.value(s, "fix", p, list, ["y", "theta"])
+        fix = r.read(s, "fix", p, SUPPORT_FIELDS)
         if not fix or any(f not in DOF_NAMES for f in fix):
             raise r.fail(f"{p}.fix", f"must be a non-empty list of \"y\" and/or \"theta\", got {fix!r}")
         prev = next((x for x in supports if x.node == node), None)
@@ -414,14 +499,14 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     actuators = []
     for i, a in enumerate(r.tables(doc, "actuator", "actuator"), 1):
         p = f"actuator[{i}]"
-        r.no_unknown(a, {"element", "material", "thickness"}, p)
-        el = r.value(a, "element", p, int)
+        r.no_unknown(a, ACTUATOR_FIELDS, p)
+        el = r.read(a, "element", p, ACTUATOR_FIELDS)
         if not 1 <= el <= n_el:
             raise r.fail(f"{p}.element", f"element {el} does not exist (the beam has elements 1..{n_el})")
         if any(x.element == el for x in actuators):
             raise r.fail(f"{p}.element", f"element {el} already has an actuator")
         actuators.append(Actuator(el, r.material(a, "material", p, piezo=True),
-                                  r.value(a, "thickness", p, float, positive=True, lo=1e-7, hi=0.1, unit="m")))
+                                  r.read(a, "thickness", p, ACTUATOR_FIELDS)))
         if len(actuators) > MAX_CHANNELS:
             raise r.fail("actuator", f"at most {MAX_CHANNELS} actuators (the handshake's channel limit)")
 
@@ -431,168 +516,31 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
         raise r.fail("sensor", f"{len(sensor_tables)} sensors: at most {MAX_CHANNELS} (the handshake's channel limit)")
     for i, s in enumerate(sensor_tables, 1):
         p = f"sensor[{i}]"
-        r.no_unknown(s, {"kind", "element", "node", "surface", "noise", "resolution", "full_scale"}, p)
-        kind = r.value(s, "kind", p, str, choices=("strain", "displacement"))
-        el = node = None
-        if kind == "strain":
-            el = r.value(s, "element", p, int)
-            if not 1 <= el <= n_el:
-                raise r.fail(f"{p}.element", f"element {el} does not exist (the beam has elements 1..{n_el})")
-            if "node" in s:
-                raise r.fail(f"{p}.node", "a strain sensor sits on an element: give 'element', not 'node'")
-        else:
-            node = r.value(s, "node", p, int)
-            if not 1 <= node <= n_nodes:
-                raise r.fail(f"{p}.node", f"node {node} does not exist (the beam has nodes 1..{n_nodes})")
-            if "element" in s:
-                raise r.fail(f"{p}.element", "a displacement sensor sits at a node: give 'node', not 'element'")
-        default_fs = 1e-3  # 1000 microstrain or 1 mm
-        # The full scale travels as float32 in the handshake and sets the int16 gain 32767 / fs:
-        # 1e-12..10 (m/m or m) is every physical strain gauge or displacement sensor, well inside.
-        fs = r.value(s, "full_scale", p, float, default_fs, positive=True, lo=1e-12, hi=10.0,
-                     unit="(m/m or m)")
-        sensors.append(Sensor(
-            kind=kind, element=el, node=node,
-            surface=r.value(s, "surface", p, str, "bottom", choices=("top", "bottom")),
-            noise=r.value(s, "noise", p, float, 0.0, nonneg=True, hi=fs, unit="(at most the full scale)"),
-            resolution=r.value(s, "resolution", p, float, 0.0, nonneg=True, hi=fs,
-                               unit="(at most the full scale)"),
-            full_scale=fs,
-        ))
+        sensor = r.entry(Sensor, s, p)
+        if sensor.element is not None and not 1 <= sensor.element <= n_el:
+            raise r.fail(f"{p}.element", f"element {sensor.element} does not exist (the beam has elements 1..{n_el})")
+        if sensor.node is not None and not 1 <= sensor.node <= n_nodes:
+            raise r.fail(f"{p}.node", f"node {sensor.node} does not exist (the beam has nodes 1..{n_nodes})")
+        sensors.append(sensor)
 
-    ex = r.table(doc, "excitation", "excitation")
-    r.no_unknown(ex, set(Excitation.__dataclass_fields__), "excitation")
-    d = Excitation()
-    excitation = Excitation(
-        kind=r.value(ex, "kind", "excitation", str, d.kind, choices=("none", "impulse", "sine", "chirp", "random")),
-        node=r.value(ex, "node", "excitation", int, n_nodes),
-        amplitude=r.value(ex, "amplitude", "excitation", float, d.amplitude, lo=-1e4, hi=1e4, unit="N"),
-        duration=r.value(ex, "duration", "excitation", float, d.duration, positive=True, lo=1e-6, hi=3600.0, unit="s"),
-        frequency=r.value(ex, "frequency", "excitation", float, d.frequency, positive=True, lo=1e-3, hi=1e6, unit="Hz"),
-        frequency_end=r.value(ex, "frequency_end", "excitation", float, d.frequency_end, positive=True,
-                              lo=1e-3, hi=1e6, unit="Hz"),
-        start=r.value(ex, "start", "excitation", float, d.start, nonneg=True, hi=3600.0, unit="s"),
-        seed=r.value(ex, "seed", "excitation", int, d.seed),
-    )
+    excitation = r.entry(Excitation, r.table(doc, "excitation", "excitation"), "excitation", node=n_nodes)
     if not 1 <= excitation.node <= n_nodes:
         raise r.fail("excitation.node", f"node {excitation.node} does not exist (the beam has nodes 1..{n_nodes})")
-
-    c = r.table(doc, "control", "control")
-    r.no_unknown(c, set(Control.__dataclass_fields__), "control")
-    d = Control()
-    control = Control(
-        law=r.value(c, "law", "control", str, d.law, choices=("mimsc", "imsc", "pinv")),
-        weighting=r.value(c, "weighting", "control", float, d.weighting, positive=True, lo=1e-6, hi=1e6),
-        modes=r.value(c, "modes", "control", int, d.modes, nonneg=True),
-        time_sharing_interval=r.value(c, "time_sharing_interval", "control", float, d.time_sharing_interval,
-                                      nonneg=True, hi=10.0, unit="s"),
-        rate=r.value(c, "rate", "control", float, d.rate, positive=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz"),
-        step=r.value(c, "step", "control", float, d.step, nonneg=True, lo=1e-8, hi=1.0, unit="s", zero_ok=True),
-        horizon=r.value(c, "horizon", "control", float, d.horizon, positive=True, lo=1e-3, hi=MAX_HORIZON_S, unit="s"),
-        damping=r.value(c, "damping", "control", float, d.damping, nonneg=True),
-        plant_modes=r.value(c, "plant_modes", "control", int, d.plant_modes, nonneg=True),
-        enabled=r.value(c, "enabled", "control", bool, d.enabled),
-    )
-    if not float(control.rate).is_integer():
-        raise r.fail("control.rate", f"must be a whole number of Hz (the handshake carries it so), got {control.rate!r}")
-    if control.step and control.step > control.horizon:
-        raise r.fail("control.step", f"must not exceed the horizon ({control.horizon:g} s), got {control.step!r}")
-    if control.plant_modes and control.modes and control.plant_modes < control.modes:
-        raise r.fail("control.plant_modes", f"must be at least control.modes ({control.modes}) or 0 (all)")
-    if control.damping >= 1:
-        raise r.fail("control.damping", f"modal damping ratio must be below 1, got {control.damping}")
-
-    lim = r.table(doc, "limits", "limits")
-    r.no_unknown(lim, set(Limits.__dataclass_fields__), "limits")
-    limits = Limits(
-        voltage=r.value(lim, "voltage", "limits", float, 0.0, nonneg=True, lo=1e-3, hi=MAX_CLAMP_V, unit="V",
-                        zero_ok=True),
-        slew_rate=r.value(lim, "slew_rate", "limits", float, 0.0, nonneg=True, lo=1e-3, hi=1e12, unit="V/s",
-                          zero_ok=True),
-    )
-
-    ln = r.table(doc, "link", "link")
-    r.no_unknown(ln, set(Link.__dataclass_fields__), "link")
-    d = Link()
-    link = Link(
-        url=r.value(ln, "url", "link", str, d.url),
-        node_id=r.value(ln, "node_id", "link", int, d.node_id),
-        loss_periods=r.value(ln, "loss_periods", "link", int, d.loss_periods, positive=True,
-                             lo=LOSS_PERIODS[0], hi=LOSS_PERIODS[1], unit="periods"),
-        watchdog=r.value(ln, "watchdog", "link", float, d.watchdog, positive=True,
-                         lo=WATCHDOG_S[0], hi=WATCHDOG_S[1], unit="s"),
-    )
+    control = r.entry(Control, r.table(doc, "control", "control"), "control")
+    limits = r.entry(Limits, r.table(doc, "limits", "limits"), "limits")
+    link = r.entry(Link, r.table(doc, "link", "link"), "link")
     if link.loss_periods / control.rate > MAX_LOSS_S:
         raise r.fail("link.loss_periods", f"{link.loss_periods} periods at {control.rate:g} Hz is "
                                           f"{link.loss_periods / control.rate:g} s: at most {MAX_LOSS_S:g} s")
-    if not 0 <= link.node_id <= 15:
-        raise r.fail("link.node_id", f"must be in 0..15, got {link.node_id}")
+    emulator = r.entry(EmulatorConfig, r.table(doc, "emulator", "emulator"), "emulator")
+    observer = r.entry(ObserverConfig, r.table(doc, "observer", "observer"), "observer")
 
     spec = BeamSpec(width, tuple(segments), tuple(supports), tuple(actuators), mass_matrix)
     rig = Rig(rig_name, description, source, spec, tuple(sensors), excitation, control, limits, link,
-              emulator=r.table(doc, "emulator", "emulator"), observer=r.table(doc, "observer", "observer"),
-              emulator_config=_emulator_config(r, r.table(doc, "emulator", "emulator")))
-    _observer_config(r, rig.observer)  # validate now: a bad [observer] fails at load, not at design
+              emulator_config=emulator, observer_config=observer,
+              tables=frozenset(k for k in ("emulator", "observer") if k in doc))
     _check_restrained(rig, r)
     return rig
-
-
-def _observer_config(r: _Reader, t: dict) -> ObserverConfig:
-    p = "observer"
-    r.no_unknown(t, set(ObserverConfig.__dataclass_fields__), p)
-    d = ObserverConfig()
-    return ObserverConfig(
-        modes=r.value(t, "modes", p, int, d.modes, nonneg=True),
-        control_modes=r.value(t, "control_modes", p, int, d.control_modes, nonneg=True),
-        process_noise=r.value(t, "process_noise", p, float, d.process_noise, positive=True, lo=1e-12, hi=1e6),
-        measurement_noise=r.value(t, "measurement_noise", p, float, d.measurement_noise, nonneg=True,
-                                  lo=1e-15, hi=10.0, unit="(m/m or m)", zero_ok=True),
-        gains=r.value(t, "gains", p, str, d.gains, choices=("robust", "discrete", "continuous")),
-        late_samples=r.value(t, "late_samples", p, int, d.late_samples, choices=(0, 1, 2, 3)),
-    )
-
-
-def _emulator_config(r: _Reader, t: dict) -> EmulatorConfig:
-    """Validate the ``[emulator]`` table (see :class:`EmulatorConfig`)."""
-    p = "emulator"
-    r.no_unknown(t, set(EmulatorConfig.__dataclass_fields__), p)
-    d = EmulatorConfig()
-    damping = t.get("damping", 0.0)
-    ratios = damping if isinstance(damping, list) else [damping]
-    if not ratios:
-        raise r.fail(f"{p}.damping", "must be a number or a non-empty list of numbers")
-    zeta = []
-    for i, z in enumerate(ratios):
-        z = r.value({"damping": z}, "damping", p, float)
-        if not 0.0 <= z < 1.0:
-            where = f"{p}.damping" + (f"[{i + 1}]" if isinstance(damping, list) else "")
-            raise r.fail(where, f"modal damping ratio must be in [0, 1), got {z!r}")
-        zeta.append(z)
-    cfg = EmulatorConfig(
-        refine=r.value(t, "refine", p, int, d.refine, positive=True),
-        mass_matrix=r.value(t, "mass_matrix", p, str, d.mass_matrix, choices=("", "lumped", "consistent")),
-        damping=tuple(zeta),
-        stiffness_error=r.value(t, "stiffness_error", p, float, d.stiffness_error, hi=10.0),
-        mass_error=r.value(t, "mass_error", p, float, d.mass_error, hi=10.0),
-        modes=r.value(t, "modes", p, int, d.modes, nonneg=True),
-        rate=r.value(t, "rate", p, float, d.rate, nonneg=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz", zero_ok=True),
-        bandwidth=r.value(t, "bandwidth", p, float, d.bandwidth, nonneg=True, lo=1e-3, hi=1e7, unit="Hz",
-                          zero_ok=True),
-        slew_rate=r.value(t, "slew_rate", p, float, d.slew_rate, hi=1e12, unit="V/s"),
-        heartbeat=r.value(t, "heartbeat", p, float, d.heartbeat, positive=True, lo=0.1, hi=1000.0, unit="Hz"),
-        stale=r.value(t, "stale", p, float, d.stale, nonneg=True, lo=1e-4, hi=WATCHDOG_S[1], unit="s", zero_ok=True),
-        seed=r.value(t, "seed", p, int, d.seed, lo=0, hi=2**63 - 1),
-        output_full_scale=r.value(t, "output_full_scale", p, float, d.output_full_scale, nonneg=True,
-                                  lo=1e-3, hi=10 * MAX_CLAMP_V, unit="V", zero_ok=True),
-    )
-    if cfg.rate and not float(cfg.rate).is_integer():
-        raise r.fail(f"{p}.rate", f"must be a whole number of Hz, got {cfg.rate!r}")
-    for key in ("stiffness_error", "mass_error"):
-        if not getattr(cfg, key) > -1.0:
-            raise r.fail(f"{p}.{key}", f"a relative error must be in (-1, 10], got {getattr(cfg, key)!r}")
-    if cfg.refine > 200:
-        raise r.fail(f"{p}.refine", f"at most 200, got {cfg.refine}")
-    return cfg
 
 
 #: two supports that hold only y must be at least this fraction of the beam's length apart: closer
