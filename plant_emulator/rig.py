@@ -53,12 +53,12 @@ class Sensor(Table):
     TABLE = "sensor"
     kind: str = spec(str, choices=("strain", "displacement"),
                      doc="a strain gauge on an element's host surface, or y at a node")
-    element: int | None = spec(int, None, doc="the element of a strain gauge (1..elements)")
-    node: int | None = spec(int, None, doc="the node of a displacement sensor (1..nodes)")
+    element: int | None = spec(int, None, note="1..elements; strain only", doc="the element of a strain gauge (1..elements)")
+    node: int | None = spec(int, None, note="1..nodes; displacement only", doc="the node of a displacement sensor (1..nodes)")
     # The full scale travels as float32 in the handshake and sets the int16 gain 32767 / fs:
     # 1e-12..10 (m/m or m) is every physical strain gauge or displacement sensor, well inside.
     full_scale: float = spec(float, 1e-3, positive=True, lo=1e-12, hi=10.0, unit="(m/m or m)",
-                             doc="ADC range +/- in the reading's unit (1e-3: 1000 microstrain or 1 mm)")
+                             doc="ADC range +/- (float32 on the wire; 1e-3: 1000 microstrain or 1 mm)")
     surface: str = spec(str, "bottom", choices=("top", "bottom"), doc="host surface of a strain gauge")
     noise: float = spec(float, 0.0, nonneg=True, note="at most the full scale",
                         doc="RMS noise in the reading's unit")
@@ -93,7 +93,7 @@ class Excitation(Table):
     kind: str = spec(str, "impulse", choices=("none", "impulse", "sine", "chirp", "random"), doc="the load's shape")
     # 0 (unset) is the tip: the loader fills in the last node and checks the number against the beam
     node: int = spec(int, 0, note="1..nodes; unset = the tip", doc="where the load acts")
-    amplitude: float = spec(float, 0.1, lo=-1e4, hi=1e4, unit="N", doc="peak (impulse, sine, chirp) or RMS (random) force")
+    amplitude: float = spec(float, 0.1, lo=-1e4, hi=1e4, unit="N", doc="peak (impulse, sine, chirp) or RMS (random) force (at most 10 N sent as a command)")
     duration: float = spec(float, 1e-3, positive=True, lo=1e-6, hi=3600.0, unit="s", doc="impulse length, chirp sweep time")
     frequency: float = spec(float, 100.0, positive=True, lo=1e-3, hi=1e6, unit="Hz",
                             doc="sine frequency, chirp start, random band limit")
@@ -120,7 +120,7 @@ class Control(Table):
     time_sharing_interval: float = spec(float, 0.0, nonneg=True, hi=10.0, unit="s",
                                         doc="offline time-sharing interval (0 = one control step)")
     rate: float = spec(float, 5000.0, positive=True, lo=1.0, hi=float(MAX_RATE_HZ), unit="Hz",
-                       note="a whole number", doc="the runtime loop rate")
+                       note="a whole number", doc="the runtime loop rate (a u16 in the handshake)")
     step: float = spec(float, 0.0, nonneg=True, lo=1e-8, hi=1.0, unit="s", zero_ok=True,
                        note="at most the horizon", doc="offline simulation step (0 = eq. 29)")
     horizon: float = spec(float, 0.2, positive=True, lo=1e-3, hi=MAX_HORIZON_S, unit="s",
@@ -327,7 +327,7 @@ BEAM_FIELDS = {
 SEGMENT_FIELDS = {
     "length": Spec(float, positive=True, lo=1e-6, hi=100.0, unit="m", doc="one [[beam.segment]] per step, from node 1 outwards"),
     "thickness": Spec(float, positive=True, lo=1e-7, hi=1.0, unit="m", doc="of the host"),
-    "material": Spec(str, note="a built-in name or an inline table", doc="see [material] below"),
+    "material": Spec(str, note="a built-in name or an inline table", doc="the host's: the material.* fields inline, or a built-in name"),
     "elements": Spec(int, 1, positive=True, hi=MAX_ELEMENTS, note=f"their sum at most {MAX_ELEMENTS}",
                      doc="FE elements of the segment"),
 }

@@ -123,8 +123,14 @@ class Spec:
         elif self.typ == "ratios":
             parts.append("[0, 1), or a list of them")
         elif self.lo is not None or self.hi is not None:
-            lo = self.lo if self.lo is not None else (0 if self.nonneg else None)
-            parts.append(("0 or " if self.zero_ok else "") + _range(lo, self.hi, self.unit))
+            lo = self.lo if self.lo is not None else (0 if self.nonneg else 1 if self.positive and self.typ is int
+                                                      else None)
+            if self.typ is int and lo is not None and self.hi is not None:  # whole numbers as written
+                text = f"{lo}..{self.hi}" + (f" {self.unit}" if self.unit else "")
+            else:
+                text = _range(lo, self.hi, self.unit)
+            parts.append(("0 or " if self.zero_ok else "") + ("positive, " if self.positive and lo is None else "")
+                         + text)
         elif self.positive:
             parts.append("positive")
         elif self.nonneg:
@@ -190,6 +196,8 @@ def _default_text(s: Spec) -> str:
         return "unset"
     if isinstance(d, tuple):
         d = d[0] if len(d) == 1 else list(d)
+    if isinstance(d, list):
+        return "[" + ", ".join(f'"{x}"' if isinstance(x, str) else repr(x) for x in d) + "]"
     if isinstance(d, bool):
         return "true" if d else "false"
     if isinstance(d, str):
