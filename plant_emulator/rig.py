@@ -7,7 +7,6 @@ on stderr and exit code 2. Built-in rigs (the paper's) can be named instead of a
 """
 from __future__ import annotations
 
-import math
 import sys
 from dataclasses import dataclass, field, asdict
 from importlib import resources
@@ -466,12 +465,8 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     for i, s in enumerate(seg_tables, 1):
         p = f"beam.segment[{i}]"
         r.no_unknown(s, SEGMENT_FIELDS, p)
-        segments.append(Segment(
-            length=r.read(s, "length", p, SEGMENT_FIELDS),
-            thickness=r.read(s, "thickness", p, SEGMENT_FIELDS),
-            material=r.material(s, "material", p, piezo=False),
-            elements=r.read(s, "elements", p, SEGMENT_FIELDS),
-        ))
+        segments.append(Segment(**{k: r.material(s, k, p, piezo=False) if k == "material"
+                                   else r.read(s, k, p, SEGMENT_FIELDS) for k in SEGMENT_FIELDS}))
     n_el = sum(s.elements for s in segments)
     if n_el > MAX_ELEMENTS:
         raise r.fail("beam.segment", f"{n_el} elements in all: at most {MAX_ELEMENTS}")
@@ -505,8 +500,8 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
             raise r.fail(f"{p}.element", f"element {el} does not exist (the beam has elements 1..{n_el})")
         if any(x.element == el for x in actuators):
             raise r.fail(f"{p}.element", f"element {el} already has an actuator")
-        actuators.append(Actuator(el, r.material(a, "material", p, piezo=True),
-                                  r.read(a, "thickness", p, ACTUATOR_FIELDS)))
+        actuators.append(Actuator(element=el, material=r.material(a, "material", p, piezo=True),
+                                  thickness=r.read(a, "thickness", p, ACTUATOR_FIELDS)))
         if len(actuators) > MAX_CHANNELS:
             raise r.fail("actuator", f"at most {MAX_CHANNELS} actuators (the handshake's channel limit)")
 

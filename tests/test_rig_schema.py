@@ -138,3 +138,15 @@ def test_tables_are_held_once_validated():
     assert r.emulator is r.emulator_config and r.emulator_config.damping == (0.01, 0.02)
     assert r.tables == {"emulator", "observer"}
     assert rigmod.loads(rigmod.to_toml(r)).to_dict() | {"rig": None} == r.to_dict() | {"rig": None}
+
+
+def test_beam_tables_match_the_beam_dataclasses():
+    """The beam's tables build beam.py's dataclasses from their specs by name: the two lists agree."""
+    from plant_emulator import beam, materials
+
+    names = lambda cls: [f.name for f in dataclasses.fields(cls)]  # noqa: E731
+    assert list(rigmod.SEGMENT_FIELDS) == names(beam.Segment)
+    assert list(rigmod.ACTUATOR_FIELDS) == names(beam.Actuator)
+    assert list(rigmod.SUPPORT_FIELDS) == names(beam.Support)
+    assert set(rigmod.MATERIAL_FIELDS) == set(names(materials.Material))
+    assert set(rigmod.BEAM_FIELDS) <= set(names(beam.BeamSpec))
