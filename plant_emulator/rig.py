@@ -4,6 +4,14 @@ and link, validated on load.
 Every problem is reported as a :class:`RigError` naming the file, the field (a dotted path
 such as ``actuator[2].thickness``) and what is wrong; the command line turns it into one line
 on stderr and exit code 2. Built-in rigs (the paper's) can be named instead of a path.
+
+The schema is declared once, here: each table a frozen dataclass whose fields carry their
+:class:`~plant_emulator.rig_schema.Spec` (type, default, bounds, unit, doc) and check themselves
+on construction, so ``dataclasses.replace`` with a bad value raises the loader's RigError; the
+beam's tables (built into beam.py's dataclasses) are spec dicts the loader reads by name. The
+loader adds only the file name, array indices and the checks that need the whole rig (node and
+element numbers, mode counts, clamps, loss_periods at the loop rate). :func:`schema_markdown`
+generates the README's rig-file reference (``tools/rig_reference``).
 """
 from __future__ import annotations
 
@@ -26,8 +34,8 @@ from .rig_schema import REQUIRED, RigError, Spec, Table, _range, spec
 
 
 # Bounds on every number that sizes memory or time, or that goes on the wire (the handshake
-# carries at most 64 channels and float32 full scales; rates are whole Hz in a u16). The README's
-# rig-file section lists them; a value outside is refused on load with its range in the message.
+# carries at most 64 channels and float32 full scales; rates are whole Hz in a u16). The fields'
+# specs below use them; a value outside is refused on load with its range in the message.
 MAX_ELEMENTS = 500  #: FE elements of the design beam (1002 DOFs: dense matrices of 8 MB)
 MAX_TRUTH_ELEMENTS = 1000  #: elements x [emulator] refine of the truth model
 MAX_CHANNELS = 64  #: actuators and sensors each (the handshake's limit)
