@@ -259,8 +259,8 @@ class ObserverConfig(Table):
 @dataclass
 class Rig:
     """A loaded, validated rig. ``emulator_config`` and ``observer_config`` are the ``[emulator]``
-    and ``[observer]`` tables, validated once, defaults filled in; ``tables`` names the optional
-    tables the file gave."""
+    and ``[observer]`` tables, validated once, defaults filled in; ``tables`` names those of them
+    the file gave (non-empty)."""
 
     name: str
     description: str
@@ -541,7 +541,7 @@ def parse(doc: dict, source: str = "", name: str = "") -> Rig:
     spec = BeamSpec(width, tuple(segments), tuple(supports), tuple(actuators), mass_matrix)
     rig = Rig(rig_name, description, source, spec, tuple(sensors), excitation, control, limits, link,
               emulator_config=emulator, observer_config=observer,
-              tables=frozenset(k for k in ("emulator", "observer") if k in doc))
+              tables=frozenset(k for k in ("emulator", "observer") if doc.get(k)))  # an empty table gives nothing
     _check_restrained(rig, r)
     return rig
 

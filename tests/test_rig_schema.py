@@ -150,3 +150,10 @@ def test_beam_tables_match_the_beam_dataclasses():
     assert list(rigmod.SUPPORT_FIELDS) == names(beam.Support)
     assert set(rigmod.MATERIAL_FIELDS) == set(names(materials.Material))
     assert set(rigmod.BEAM_FIELDS) <= set(names(beam.BeamSpec))
+
+
+def test_an_empty_emulator_table_is_no_emulator_table():
+    """As when ``rig.emulator`` was the raw table: an empty ``[emulator]`` is falsy (the design's
+    ``--check-truth`` builds no separate truth model for it)."""
+    assert rigmod.loads(BASE + "\n[emulator]\n").emulator is None
+    assert rigmod.loads(BASE + "\n[emulator]\nrefine = 2\n").emulator.refine == 2
