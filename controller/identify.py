@@ -145,16 +145,9 @@ def lscf_poles(f: np.ndarray, H: np.ndarray, approx_hz: np.ndarray) -> tuple[np.
 def zoh_filter(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``(b, a)`` of the exact ZOH response of ``u'' + 2 zeta w u' + w^2 u = v`` (output ``u``)
     for scipy.signal.lfilter: ``y_k`` answers ``v`` held up to ``t_k`` (one-sample delay included)."""
-    w, z = omega, zeta
-    wd = w * np.sqrt(1 - z**2)
-    e = np.exp(-z * w * dt)
-    c, s = np.cos(wd * dt), np.sin(wd * dt)
-    a12 = e * s / wd
-    a11 = e * c + z * w * a12
-    a22 = e * c - z * w * a12
-    a21 = -(w**2) * a12
-    b1 = (1 - a11) / w**2
-    b2 = a12
+    from plant_emulator.truth import zoh_coefficients  # the emulator's own closed-form ZOH
+
+    a11, a12, a21, a22, b1, b2 = (float(c) for c in zoh_coefficients(omega, zeta, dt))
     return (np.array([0.0, b1, a12 * b2 - a22 * b1]),
             np.array([1.0, -(a11 + a22), a11 * a22 - a12 * a21]))
 
