@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -303,35 +301,23 @@ print(json.dumps({"handshake": hs is not None, "outputs": len(hs.outputs) if hs 
 """
 
 
-def test_udp_multicast_can_in_a_network_namespace(damped_rig):
+def test_udp_multicast_can_in_a_network_namespace(damped_rig, in_netns):
     """The same emulator on a python-can bus (udp_multicast, both processes in a private
     namespace whose only interface is lo). Frames may be lost on it: only behaviour is checked."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("needs root and iproute2 for a private network namespace")
-    name = f"phemu-{uuid.uuid4().hex[:8]}"
-    if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
-        pytest.skip("ip netns add failed")
-    try:
-        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
-                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
-            if subprocess.run(["ip", "-n", name, *cmd], capture_output=True).returncode != 0:
-                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed")
-        url = "can://udp_multicast/239.74.163.2"
-        ns = ["ip", "netns", "exec", name]
-        emu = subprocess.Popen([*ns, sys.executable, "-m", "controller.cli", "emulate", damped_rig, "--link", url,
-                                "--duration", "4", "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, env=ENV, cwd=ROOT)
-        ready = json.loads(emu.stdout.readline())
-        assert ready["event"] == "ready" and ready["peer_url"] is None
-        ctl = subprocess.run([*ns, sys.executable, "-c", CAN_CONTROLLER, url], capture_output=True, text=True,
-                             env=ENV, cwd=ROOT, timeout=60)
-        assert ctl.returncode == 0, ctl.stderr
-        seen = json.loads(ctl.stdout.strip().splitlines()[-1])
-        out, err = emu.communicate(timeout=30)
-        assert emu.returncode == 0, err
-        summary = json.loads(out.strip().splitlines()[-1])
-    finally:
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    url = "can://udp_multicast/239.74.163.2"
+    ns = in_netns
+    emu = subprocess.Popen([*ns, sys.executable, "-m", "controller.cli", "emulate", damped_rig, "--link", url,
+                            "--duration", "4", "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True, env=ENV, cwd=ROOT)
+    ready = json.loads(emu.stdout.readline())
+    assert ready["event"] == "ready" and ready["peer_url"] is None
+    ctl = subprocess.run([*ns, sys.executable, "-c", CAN_CONTROLLER, url], capture_output=True, text=True,
+                         env=ENV, cwd=ROOT, timeout=60)
+    assert ctl.returncode == 0, ctl.stderr
+    seen = json.loads(ctl.stdout.strip().splitlines()[-1])
+    out, err = emu.communicate(timeout=30)
+    assert emu.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
     assert seen["handshake"] and seen["outputs"] == 1 and seen["armed"] and seen["samples"] > 100
     assert summary["reason"] == "duration" and summary["setpoints_accepted"] > 100
     assert summary["max_abs_voltage_v"] == pytest.approx(50.0, abs=5250 / 32767)

@@ -238,40 +238,25 @@ print(json.dumps({"session": session, "armed": state == 1, "samples": samples, "
 """
 
 
-def test_classic_can_dbc_over_udp_multicast_in_a_network_namespace(rig_path, tmp_path):
+def test_classic_can_dbc_over_udp_multicast_in_a_network_namespace(rig_path, tmp_path, in_netns):
     """The same with the classic-CAN DBC on a python-can bus (udp_multicast in a private namespace):
     cantools encodes the setpoint and plainly decodes every frame (8 bytes, as the DBC says)."""
-    import shutil
-    import uuid
-
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("needs root and iproute2 for a private network namespace")
     dbc = tmp_path / "rig.dbc"
     dbc.write_text(dbc_text(rig_path, fd=False))
-    name = f"phdbc-{uuid.uuid4().hex[:8]}"
-    if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
-        pytest.skip("ip netns add failed")
     X = 700.0
-    try:
-        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
-                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
-            if subprocess.run(["ip", "-n", name, *cmd], capture_output=True).returncode != 0:
-                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed")
-        url = "can://udp_multicast/239.74.163.2"
-        ns = ["ip", "netns", "exec", name]
-        emu = subprocess.Popen([*ns, sys.executable, "-m", "controller.cli", "emulate", rig_path, "--link", url,
-                                "--duration", "5", "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, env=ENV, cwd=ROOT)
-        assert json.loads(emu.stdout.readline())["event"] == "ready"
-        ctl = subprocess.run([*ns, sys.executable, "-c", CANTOOLS_CLIENT, "239.74.163.2", str(dbc), str(X)],
-                             capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
-        assert ctl.returncode == 0, ctl.stderr
-        seen = json.loads(ctl.stdout.strip().splitlines()[-1])
-        out, err = emu.communicate(timeout=30)
-        assert emu.returncode == 0, err
-        summary = json.loads(out.strip().splitlines()[-1])
-    finally:
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    url = "can://udp_multicast/239.74.163.2"
+    ns = in_netns
+    emu = subprocess.Popen([*ns, sys.executable, "-m", "controller.cli", "emulate", rig_path, "--link", url,
+                            "--duration", "5", "--no-schedule"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True, env=ENV, cwd=ROOT)
+    assert json.loads(emu.stdout.readline())["event"] == "ready"
+    ctl = subprocess.run([*ns, sys.executable, "-c", CANTOOLS_CLIENT, "239.74.163.2", str(dbc), str(X)],
+                         capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    assert ctl.returncode == 0, ctl.stderr
+    seen = json.loads(ctl.stdout.strip().splitlines()[-1])
+    out, err = emu.communicate(timeout=30)
+    assert emu.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
     assert seen["session"] and seen["armed"] and seen["samples"] > 200
     assert seen["worst_counts"] <= 1.0
     assert summary["setpoints_accepted"] > 100 and summary["setpoints_rejected"]["session"] == 0

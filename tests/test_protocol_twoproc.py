@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import pytest
@@ -84,26 +83,7 @@ def test_pty_two_processes(n_out, n_in):
 
 
 # ---- udp_multicast in a private network namespace ------------------------------------------
-@pytest.fixture
-def netns():
-    """A fresh network namespace whose only interface is lo, multicast on, 224.0.0.0/4 routed to lo."""
-    if os.geteuid() != 0:
-        pytest.skip("udp_multicast tests need root to create a network namespace")
-    name = f"phproto-{uuid.uuid4().hex[:8]}"
-    r = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"ip netns add failed: {r.stderr.strip()}")
-    try:
-        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
-                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
-            r = subprocess.run(["ip", "-n", name, *cmd], capture_output=True, text=True)
-            if r.returncode != 0:
-                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed: {r.stderr.strip()}")
-        links = subprocess.run(["ip", "-n", name, "-o", "link"], capture_output=True, text=True).stdout
-        assert [ln.split(":")[1].strip() for ln in links.splitlines()] == ["lo"]
-        yield name
-    finally:
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+# (the netns fixture is in conftest.py)
 
 
 @pytest.mark.parametrize("query,n_out,n_in", [("", 2, 3), ("?fd=true", 4, 40)])

@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -282,41 +280,24 @@ link.close()
 """
 
 
-@pytest.fixture
-def netns():
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("needs root and iproute2 for a private network namespace")
-    name = f"phsup-{uuid.uuid4().hex[:8]}"
-    if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
-        pytest.skip("ip netns add failed")
-    try:
-        for cmd in (["link", "set", "lo", "up"], ["link", "set", "lo", "multicast", "on"],
-                    ["route", "add", "224.0.0.0/4", "dev", "lo"]):
-            if subprocess.run(["ip", "-n", name, *cmd], capture_output=True).returncode != 0:
-                pytest.skip(f"ip -n {name} {' '.join(cmd)} failed")
-        yield ["ip", "netns", "exec", name]
-    finally:
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
-
-
 @pytest.mark.parametrize("what", ["disarm", "handshake"])
-def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_path):
+def test_the_amplifiers_state_is_supervised_over_can(design, in_netns, what, tmp_path):
     """Over udp_multicast: a third node sends DISARM (as a second controller would) or a HANDSHAKE
     that does not match the design (an amplifier rebooted with another configuration, or a
     duplicate node) 1.5 s into the run. The controller ends with exit 3 and says why."""
     rig = tmp_path / "can.toml"
     url = "can://udp_multicast/239.74.163.2"
     rig.write_text(BASE.replace('url = "pty"', f'url = "{url}"'))
-    emu = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", url,
+    emu = subprocess.Popen([*in_netns, sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", url,
                             "--no-schedule", "--trace"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            env=ENV, cwd=ROOT)
     try:
         json.loads(emu.stdout.readline())
-        intr = subprocess.Popen([*netns, sys.executable, "-c", INTRUDER, url, what,
+        intr = subprocess.Popen([*in_netns, sys.executable, "-c", INTRUDER, url, what,
                                  "controller" if what == "disarm" else "amplifier"], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
         assert intr.stdout.readline().strip() == "ready", intr.stderr.read()
-        ctl = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
+        ctl = subprocess.Popen([*in_netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
                                 "--json", "--impulse", "0.1", "--duration", "10"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
         iout, ierr = intr.communicate("go\n", timeout=60)
@@ -341,17 +322,17 @@ def test_the_amplifiers_state_is_supervised_over_can(design, netns, what, tmp_pa
     assert t_end - t_event < 5.0
 
 
-def test_a_diverging_loop_is_stopped_over_can(design, netns, tmp_path):
+def test_a_diverging_loop_is_stopped_over_can(design, in_netns, tmp_path):
     """The piezo wired backwards, over udp_multicast in a private namespace: stopped as over the pty."""
     url = "can://udp_multicast/239.74.163.2"
     rig = tmp_path / "can.toml"
     rig.write_text(BASE.replace('url = "pty"', f'url = "{url}"'))
-    emu = subprocess.Popen([*netns, sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", url,
+    emu = subprocess.Popen([*in_netns, sys.executable, "-m", "controller.cli", "emulate", str(rig), "--link", url,
                             "--no-schedule", "--trace", "--actuator-gain", "-1"], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     try:
         json.loads(emu.stdout.readline())
-        ctl = subprocess.run([*netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
+        ctl = subprocess.run([*in_netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
                               "--json", "--impulse", "0.1", "--duration", "3"], capture_output=True, text=True,
                              env=ENV, cwd=ROOT, timeout=60)
         time.sleep(0.1)
