@@ -145,7 +145,7 @@ def lscf_poles(f: np.ndarray, H: np.ndarray, approx_hz: np.ndarray) -> tuple[np.
 def zoh_filter(omega: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``(b, a)`` of the exact ZOH response of ``u'' + 2 zeta w u' + w^2 u = v`` (output ``u``)
     for scipy.signal.lfilter: ``y_k`` answers ``v`` held up to ``t_k`` (one-sample delay included)."""
-    from plant_emulator.truth import zoh_coefficients  # the emulator's own closed-form ZOH
+    from plant_emulator.discretize import zoh_coefficients  # the emulator's own closed-form ZOH
 
     a11, a12, a21, a22, b1, b2 = (float(c) for c in zoh_coefficients(omega, zeta, dt))
     return (np.array([0.0, b1, a12 * b2 - a22 * b1]),

@@ -67,18 +67,14 @@ class ModalModel:
 
     def discrete(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact zero-order-hold ``(A, B, Cx)`` at ``dt`` [s] on the state ``[u, u']`` (closed form per mode)."""
+        from plant_emulator.discretize import zoh_coefficients  # numpy only: no FE code, no scipy
+
         n = self.n_modes
-        w, z = self.omega, self.zeta
-        wd = w * np.sqrt(1.0 - z**2)
-        e = np.exp(-z * w * dt)
-        c, s = np.cos(wd * dt), np.sin(wd * dt)
-        a12 = e * s / wd
-        a11 = e * c + z * w * a12
-        a22 = e * c - z * w * a12
+        a11, a12, a21, a22, b1, b2 = zoh_coefficients(self.omega, self.zeta, dt)
         A = np.zeros((2 * n, 2 * n))
         i = np.arange(n)
-        A[i, i], A[i, n + i], A[n + i, i], A[n + i, n + i] = a11, a12, -(w**2) * a12, a22
-        B = np.vstack([((1.0 - a11) / w**2)[:, None] * self.Bv, a12[:, None] * self.Bv])
+        A[i, i], A[i, n + i], A[n + i, i], A[n + i, n + i] = a11, a12, a21, a22
+        B = np.vstack([b1[:, None] * self.Bv, b2[:, None] * self.Bv])
         return A, B, np.hstack([self.C, np.zeros_like(self.C)])
 
     def frf(self, f_hz: np.ndarray, dt: float | None = None) -> np.ndarray:
@@ -91,13 +87,11 @@ class ModalModel:
             s = 2j * np.pi * f[:, None]
             den = self.omega**2 + 2 * self.zeta * self.omega * s + s**2  # (nf, n)
             return np.einsum("pk,fk,km->fpm", self.C, 1.0 / den, self.Bv)
-        A, _, _ = self.discrete(dt)
-        n = self.n_modes
+        from plant_emulator.discretize import zoh_coefficients
+
         z = np.exp(2j * np.pi * f * dt)
         # Per mode the 2x2 block is solved in closed form: first row of (zI - A_k)^-1 [b1; b2].
-        a11, a12, a21, a22 = (np.diag(A[:n, :n]), np.diag(A[:n, n:]), np.diag(A[n:, :n]), np.diag(A[n:, n:]))
-        b1 = (1.0 - a11) / self.omega**2
-        b2 = a12
+        a11, a12, a21, a22, b1, b2 = zoh_coefficients(self.omega, self.zeta, dt)
         zz = z[:, None]
         det = (zz - a11) * (zz - a22) - a12 * a21
         g = ((zz - a22) * b1 + a12 * b2) / det  # (nf, n): u per unit modal force

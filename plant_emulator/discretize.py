@@ -8,7 +8,6 @@ The continuous modal model is ``U'' + 2 zeta Omega U' + Omega^2 U = Bu u + Bf f`
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 
 def modal_state_matrix(omega: np.ndarray, zeta: float | np.ndarray = 0.0) -> np.ndarray:
@@ -34,5 +33,24 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     aug = np.zeros((n + k, n + k))
     aug[:n, :n] = A * dt
     aug[:n, n:] = B * dt
+    import scipy.linalg  # here, so the closed form below needs numpy only
+
     e = scipy.linalg.expm(aug)
     return e[:n, :n], e[:n, n:]
+
+
+def zoh_coefficients(omega: np.ndarray, zeta: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
+    """Closed-form ZOH update per mode over ``dt`` [s]: ``(a11, a12, a21, a22, b1, b2)`` with
+    ``u+ = a11 u + a12 u' + b1 g`` and ``u'+ = a21 u + a22 u' + b2 g`` (underdamped modes)."""
+    w = np.asarray(omega, float)
+    z = np.asarray(zeta, float)
+    wd = w * np.sqrt(1.0 - z**2)
+    e = np.exp(-z * w * dt)
+    c, s = np.cos(wd * dt), np.sin(wd * dt)
+    a12 = e * s / wd
+    a11 = e * c + z * w * a12
+    a22 = e * c - z * w * a12
+    a21 = -(w**2) * a12
+    b1 = (1.0 - a11) / w**2
+    b2 = a12  # velocity step response = displacement impulse response
+    return a11, a12, a21, a22, b1, b2

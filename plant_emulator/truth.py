@@ -22,6 +22,7 @@ import numpy as np
 
 from . import beam as beammod, modal as modalmod
 from .beam import BeamModel, dof_index
+from .discretize import zoh_coefficients  # noqa: F401 (the closed form lives there; callers use it here too)
 from .modal import ModalModel
 from .rig import EmulatorConfig, Rig
 
@@ -87,23 +88,6 @@ def build(rig: Rig, config: EmulatorConfig | None = None) -> TruthModel:
     m = len(rig.beam.actuators)
     Bv = mm.B_volts.reshape(n, m, f).sum(axis=2)
     return TruthModel(rig, cfg, model, mm, mm.omega.copy(), zeta, Bv, Y.T.copy(), Y, Theta)
-
-
-def zoh_coefficients(omega: np.ndarray, zeta: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
-    """Closed-form ZOH update per mode over ``dt`` [s]: ``(a11, a12, a21, a22, b1, b2)`` with
-    ``u+ = a11 u + a12 u' + b1 g`` and ``u'+ = a21 u + a22 u' + b2 g`` (underdamped modes)."""
-    w = np.asarray(omega, float)
-    z = np.asarray(zeta, float)
-    wd = w * np.sqrt(1.0 - z**2)
-    e = np.exp(-z * w * dt)
-    c, s = np.cos(wd * dt), np.sin(wd * dt)
-    a12 = e * s / wd
-    a11 = e * c + z * w * a12
-    a22 = e * c - z * w * a12
-    a21 = -(w**2) * a12
-    b1 = (1.0 - a11) / w**2
-    b2 = a12  # velocity step response = displacement impulse response
-    return a11, a12, a21, a22, b1, b2
 
 
 class Stepper:

@@ -152,3 +152,19 @@ def test_known_force_psd_is_the_emulators_random_force():
     assert abs(np.median(ratio) - 1) < 0.03, np.median(ratio)
     assert np.all(np.abs(ratio - 1) < 0.3)
     assert np.sqrt(np.sum(S[:, 0]) * (f[1] - f[0])) == pytest.approx(0.05, rel=0.03)  # the RMS is the amplitude
+
+
+def test_modal_model_discretisation_is_the_matrix_exponential():
+    """The closed-form ZOH the reference responses above are built on equals the matrix
+    exponential of the continuous modal model (scipy's expm, plant_emulator.discretize.zoh), for
+    three damped modes and two actuators at the loop's step: an independent check, to 1e-12."""
+    from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+
+    w = 2 * np.pi * np.array([150.0, 800.0, 1700.0])
+    zeta = np.array([0.003, 0.01, 0.05])
+    Bv = np.array([[1.0, -0.5], [0.3, 2.0], [-1.2, 0.7]])
+    m = ModalModel(w, zeta, Bv, np.eye(3))
+    A, B, _ = m.discrete(DT)
+    Ae, Be = zoh(modal_state_matrix(w, zeta), modal_input_matrix(Bv), DT)
+    np.testing.assert_allclose(A, Ae, rtol=0, atol=1e-12 * np.abs(Ae).max())
+    np.testing.assert_allclose(B, Be, rtol=0, atol=1e-12 * np.abs(Be).max())
