@@ -254,12 +254,14 @@ def test_design_decays_when_the_controller_misses_cycles(rig, designs):
     the runtime's own update and the exact stepper, the controlled modes' energy at 5 kHz falls by
     100x in 0.6 s at each cadence (the slowest controlled mode, 7.8 /s on time, gives 1e-4 alone;
     measured 7e-5, 2e-4, 3e-22). With a one-step interval (what the scan picked before the cadences
-    were checked) one cycle in three leaves every command to one window: no decay."""
+    were checked) a cadence equal to the number of windows (every other cycle with the default two
+    windows, one in three with three) leaves every command to one window: no decay of the others."""
     d = designs[5000]
     n = d.meta["control_modes"]
     for cadence in (1, 2, 3):
         E = _every(d, rig, cadence, 3000)
         assert E[-1, :n].sum() < 1e-2 * E[0, :n].sum(), cadence
     one_step = rd.build(rig, 5000, interval_steps=1)
-    E = _every(one_step, rig, 3, 3000)
+    assert one_step.n_windows >= 2
+    E = _every(one_step, rig, one_step.n_windows, 3000)
     assert E[-1, :n].sum() > 0.1 * E[0, :n].sum()
