@@ -147,3 +147,87 @@ def robust_feedback_rows(omega: np.ndarray, R: float, dt: float, late_samples: i
             ph = np.linspace(p0 - dph, p0 + dph, 9)
         rate_out[i], kp_out[i], kv_out[i] = best
     return kp_out, kv_out, rate_out
+
+
+# ---------------------------------------------------------------------- delay- and model-robust gains
+#
+# A design model's frequencies are uncertain: the FE model's discretisation error grows with the
+# mode number (the paper's 3-element lumped mesh puts mode 3 at 978 Hz, a converged mesh at
+# 1.8 kHz), an identified model's is small. A mode whose true frequency is ``s w`` while the
+# prediction rotates its state by ``w dt`` a sample gets a phase error ``(s - 1) w dt`` a sample on
+# top of each late sample's ``s w dt``: one feedback must damp the mode for every (s, delay) pair.
+
+
+def mismatch_loop_matrices(w: float, s: float, dt: float, kp: np.ndarray, kv: np.ndarray, late: int,
+                           zeta: float = 0.0, zohs: tuple | None = None) -> np.ndarray:
+    """As :func:`delay_loop_matrices` when the plant's mode is at ``s w`` [rad/s] (damping
+    ``zeta``) while the prediction and the gains assume ``w`` (undamped). ``zohs``: the two ZOH
+    models ``((Am, Bm), (Ap, Bp))`` when already computed."""
+    (Am, Bm), (Ap, Bp) = zohs if zohs is not None else (_mode_zoh(w, dt, 0.0), _mode_zoh(s * w, dt, zeta))
+    kp, kv = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kv, float))
+    K = np.stack([kp, kv], axis=1)
+    d = 3 + late
+    M = np.zeros((len(kp), d, d))
+    M[:, :2, :2] = Ap
+    M[:, :2, 2 + late] = Bp[:, 0]
+    M[:, 2, :2] = -K @ Am
+    M[:, 2, 2] = -(K @ Bm)[:, 0]
+    for j in range(1, late + 1):
+        M[:, 2 + j, 1 + j] = 1.0
+    return M
+
+
+def worst_band_rate(w: float, dt: float, kp, kv, late_samples: int, scales, zeta: float = 0.0) -> np.ndarray:
+    """Slowest decay rate [1/s] per gain pair over 0..``late_samples`` extra samples of delay and
+    every plant frequency scaling in ``scales`` (see :func:`mismatch_loop_matrices`)."""
+    out = None
+    model = _mode_zoh(w, dt, 0.0)
+    for s in scales:
+        z = (model, _mode_zoh(float(s) * w, dt, zeta))
+        for late in range(late_samples + 1):
+            rho = np.abs(np.linalg.eigvals(mismatch_loop_matrices(w, float(s), dt, kp, kv, late, zeta, z))).max(axis=1)
+            r = -np.log(np.maximum(rho, 1e-300)) / dt
+            out = r if out is None else np.minimum(out, r)
+    return out
+
+
+def band_scales(lo: float, hi: float, n: int = 9) -> np.ndarray:
+    """Frequency scalings sampled over ``[lo, hi]`` (geometric, both ends and 1 included)."""
+    s = np.geomspace(lo, hi, n) if hi > lo else np.array([lo])
+    return np.unique(np.r_[s, 1.0] if lo <= 1.0 <= hi else s)
+
+
+def band_robust_rows(omega: np.ndarray, R: float, dt: float, late_samples: int, bands, zeta: float = 0.0
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per mode, the gains ``(kp, kv)`` (no larger than the sampled LQR's for ``R``) that maximise
+    the worst decay rate over 0..``late_samples`` late samples and the plant frequency scalings
+    ``bands[i] = (lo, hi)`` of mode ``i`` (:func:`worst_band_rate`), and that worst rate [1/s].
+    The same grid search as :func:`robust_feedback_rows`."""
+    w_all = np.asarray(omega, float)
+    kpL, kvL = discrete_feedback_rows(w_all, R, dt)
+    kp_out, kv_out, rate_out = np.empty_like(w_all), np.empty_like(w_all), np.empty_like(w_all)
+    for i, w in enumerate(w_all):
+        sc = band_scales(*bands[i])
+        gL = np.hypot(kpL[i] / w, kvL[i]) / w
+        lg = np.linspace(-3.0, 0.0, 16)
+        ph = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+        best = (worst_band_rate(w, dt, kpL[i], kvL[i], late_samples, sc, zeta)[0], kpL[i], kvL[i])
+        for it in range(4):
+            G, P = np.meshgrid(gL * 10.0 ** lg, ph)
+            kp, kv = G.ravel() * w * w * np.sin(P.ravel()), G.ravel() * w * np.cos(P.ravel())
+            # The coarse grid on the band's ends and 1 only (the worst case sits at an end or
+            # at 1 for all but the sharpest gains; the finer grids, and the result, use them all).
+            r = worst_band_rate(w, dt, kp, kv, late_samples, band_scales(*bands[i], n=2) if it == 0 else sc, zeta)
+            if it == 0:
+                j = int(np.argmax(r))
+                r = np.full_like(r, -np.inf)
+                r[j] = worst_band_rate(w, dt, kp[j], kv[j], late_samples, sc, zeta)[0]
+            j = int(np.argmax(r))
+            if r[j] > best[0]:
+                best = (float(r[j]), float(kp[j]), float(kv[j]))
+            g0, p0 = np.log10(G.ravel()[j] / gL), P.ravel()[j]
+            dlg, dph = (lg[1] - lg[0]), (ph[1] - ph[0])
+            lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 9), -3.0, 0.0)
+            ph = np.linspace(p0 - dph, p0 + dph, 9)
+        rate_out[i], kp_out[i], kv_out[i] = best
+    return kp_out, kv_out, rate_out

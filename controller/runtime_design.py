@@ -40,7 +40,7 @@ from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zo
 from plant_emulator.rig import EmulatorConfig, Rig
 from plant_emulator.sensors import output_matrix
 
-from . import gains, laws
+from . import gains, laws, stability
 from .modal_model import ModalModel, fe_model
 from .design_file import DesignFileError, RuntimeDesign  # noqa: F401 (re-exported: the file format lives there)
 
@@ -215,14 +215,93 @@ def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
 MIN_ROBUST_DAMPING = 0.002
 
 
-def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float, m: int) -> int:
-    """The leading modes below the Nyquist frequency ``rate / 2`` whose delay-robust worst decay
-    rate ``worst_rate`` [1/s] is at least ``MIN_ROBUST_DAMPING * omega`` (a prefix: the
-    time-sharing windows are consecutive modes); at least ``m``."""
+def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float, m: int,
+                         limit_hz: float | None = None) -> int:
+    """The leading modes below ``limit_hz`` (default the Nyquist frequency ``rate / 2``) whose
+    robust worst decay rate ``worst_rate`` [1/s] is at least ``MIN_ROBUST_DAMPING * omega`` (a
+    prefix: the time-sharing windows are consecutive modes); at least ``m``."""
     w = np.asarray(omega, float)[:len(worst_rate)]
-    ok = (w / (2 * np.pi) < rate / 2) & (np.asarray(worst_rate) >= MIN_ROBUST_DAMPING * w)
+    lim = rate / 2 if limit_hz is None else limit_hz
+    ok = (w / (2 * np.pi) < lim) & (np.asarray(worst_rate) >= MIN_ROBUST_DAMPING * w)
     n = int(np.argmin(ok)) if not ok.all() else len(ok)
     return max(n, m, 1)
+
+
+#: Modes within this fraction below the Nyquist frequency are not candidates for control: at
+#: ``f -> f_s / 2`` a sampled mode's two phases per sample (0 and pi) leave no phase to damp it
+#: with, and a model error of a few percent puts it on the other side.
+NYQUIST_MARGIN = 0.10
+
+#: Relative frequency tolerance of a design model beyond its mesh error (stiffness and mass known
+#: to +-10 % each give frequencies within about +-10 %; the issue-16 mismatch is x0.926).
+MODEL_TOLERANCE = 0.10
+
+#: The finer mesh (elements per design element) whose frequencies bound an FE design model's
+#: discretisation error (the built-in cantilever's modes 1-5 converge to 1 % by 8).
+MESH_CHECK_REFINE = 8
+
+#: Late samples the model-robust gains must tolerate, on top of the model band (three would leave
+#: only the modes below f_s / 6 even on an exact model: the half-plane limit of gains.py).
+MODEL_BAND_LATE = 2
+
+
+def nyquist_limit(rate: float) -> float:
+    """The highest frequency [Hz] a model-robust design controls: ``rate / 2 * (1 - NYQUIST_MARGIN)``."""
+    return rate / 2 * (1 - NYQUIST_MARGIN)
+
+
+def model_bands(rig: Rig, design: ModalModel) -> list[tuple[float, float]]:
+    """Per design mode, the range ``(lo, hi)`` of true-over-model frequency ratios the design must
+    decay over. An FE design model: from 1 to the ratio of the rig's beam on a finer mesh
+    (``MESH_CHECK_REFINE`` times the rig's, or twice the design's; lumped and consistent mass)
+    to the design mesh, widened
+    by ``MODEL_TOLERANCE`` either way. An identified model: ``1 -+ MODEL_TOLERANCE`` (its
+    frequencies are measured). Reads the rig's beam, never its ``[emulator]`` table."""
+    n = design.n_modes
+    lo, hi = np.ones(n), np.ones(n)
+    if design.source.get("kind") == "fe":
+        from plant_emulator import beam as beammod, modal as modalmod
+
+        fine = max(MESH_CHECK_REFINE, 2 * int(design.source.get("refine", 1)))
+        for mass in ("lumped", "consistent"):
+            spec = replace(rig.beam.refined(fine), mass_matrix=mass)
+            w = modalmod.analyse(beammod.build(spec), n).omega[:n]
+            r = w / design.omega[:len(w)]
+            lo[:len(r)], hi[:len(r)] = np.minimum(lo[:len(r)], r), np.maximum(hi[:len(r)], r)
+    return [(float(a * (1 - MODEL_TOLERANCE)), float(b * (1 + MODEL_TOLERANCE))) for a, b in zip(lo, hi)]
+
+
+def model_check_plants(rig: Rig, dt: float) -> list[tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """The plants a model-robust design is checked on: the rig's beam on a ``MESH_CHECK_REFINE``
+    times finer mesh, lumped and consistent mass, frequencies scaled by ``1 -+ MODEL_TOLERANCE``,
+    with ``ZETA_CHECK`` modal damping (an undamped uncontrolled mode would sit on the unit circle)."""
+    out = []
+    for mass in ("lumped", "consistent"):
+        cfg = EmulatorConfig(refine=MESH_CHECK_REFINE, mass_matrix=mass, damping=(ZETA_CHECK,))
+        t = truthmod.build(rig, cfg)
+        for s in np.linspace(1 - MODEL_TOLERANCE, 1 + MODEL_TOLERANCE, CHECK_SCALINGS):
+            ts = replace(t, omega=t.omega * s)
+            out.append((f"{MESH_CHECK_REFINE}x finer {mass}-mass mesh x{s:.3f}", plant_matrices(ts, dt, rig.sensors)))
+    return out
+
+
+#: Frequency scalings of each check plant, evenly over 1 -+ MODEL_TOLERANCE: spillover through a
+#: mis-modelled mode turns its loop phase continuously with the frequency error, so a sparse grid
+#: misses unstable ones; five points (steps of 5 %) keep a design's build to seconds.
+CHECK_SCALINGS = 5
+
+#: Modal damping of the check plants: the low end of a steel beam's (docs: robustness.ZETA_FLOOR).
+ZETA_CHECK = 0.001
+
+
+def _why_default(row: dict, rate: float, gains_kind: str) -> str:
+    if row["role"] == "residual":
+        return "outside the observer's modes"
+    if row["above_nyquist"]:
+        return "above the Nyquist frequency: aliased, no sampled feedback controls it"
+    if gains_kind == "discrete":
+        return "fewer than eight samples a period (the discrete gains' rule)"
+    return "not chosen by the gains' rule"
 
 
 def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
@@ -247,14 +326,37 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     vlim = voltage_clamp(beam.voltage_limits, rig.limits.voltage)
     amplifier = _amplifier(rig, rate, beam)  # what its handshake must say (DBC, checks)
     # --- the design model (commissioning, issue 11): one ModalModel type, FE or identified.
-    design = _design_model(rig, model)
+    design = _design_model(rig, model, rate if ob.gains == "robust-model" else None)
     m = design.Bv.shape[1]
     n_all = design.n_modes
     R = rig.control.weighting
     late_max = int(getattr(ob, "late_samples", 3))
     zeta = rig.control.damping
     robust = None
-    if ob.gains == "robust":
+    bands = None
+    why: dict[int, str] = {}
+    if ob.gains == "robust-model":
+        # Every mode below the Nyquist frequency less its margin is a candidate; each gets the
+        # gains that decay it fastest in the worst of its model band and 0..late samples late.
+        late_max = min(late_max, MODEL_BAND_LATE)
+        n_r = max(int(np.sum(design.omega / (2 * np.pi) < nyquist_limit(rate))), ob.control_modes, rig.control.modes, m)
+        n_r = min(n_r, n_all)
+        bands = model_bands(rig, design)
+        robust = gains.band_robust_rows(design.omega[:n_r], R, dt, late_max, bands[:n_r], zeta)
+        n_c = ob.control_modes or rig.control.modes or robust_control_modes(design.omega, robust[2], rate, m,
+                                                                            nyquist_limit(rate))
+        for i in range(n_all):
+            f = design.omega[i] / (2 * np.pi)
+            if f >= nyquist_limit(rate):
+                why[i] = (f"above {1 - NYQUIST_MARGIN:g} x the Nyquist frequency ({nyquist_limit(rate):.0f} Hz): "
+                          "aliased, no sampled feedback controls it")
+            elif robust[2][i] < MIN_ROBUST_DAMPING * design.omega[i]:
+                why[i] = (f"no gain decays it at damping >= {MIN_ROBUST_DAMPING:g} over its model band "
+                          f"x{bands[i][0]:.2f}..x{bands[i][1]:.2f} with 0..{late_max} late samples "
+                          f"(best worst-case rate {robust[2][i]:.3g} /s)")
+            elif i >= n_c:
+                why[i] = "a lower mode cannot be made robust (the time-sharing windows are consecutive modes)"
+    elif ob.gains == "robust":
         # Delay-robust gains for every mode below the Nyquist frequency (and any asked for above).
         n_r = max(int(np.sum(design.omega / (2 * np.pi) < rate / 2)), ob.control_modes, rig.control.modes, m)
         robust = gains.robust_feedback_rows(design.omega[:min(n_r, n_all)], R, dt, late_max, zeta)
@@ -292,13 +394,18 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     design_d = design.with_damping(zeta) if design.source.get("kind") == "fe" else design
     Ap, Bp, Cp = model_matrices(design_d, dt)
 
+    # The model-robust gains are also checked on the whole loop against the rig's own beam on a
+    # converged mesh (both mass matrices, frequencies scaled by the tolerance): the plants the
+    # model band stands for, computable on a bench (no [emulator] table).
+    checks = model_check_plants(rig, dt) if bands is not None else []
+
     def assemble(n_c: int, lqr: bool = False) -> RuntimeDesign:
         """Law, windows and interval for the first ``n_c`` modes (``lqr``: the sampled LQR gains
         even when the robust ones were asked for: the fallback)."""
         # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
         if robust is not None and not lqr:
             rows = (robust[0][:n_c], robust[1][:n_c])
-        elif ob.gains in ("discrete", "robust"):
+        elif ob.gains in ("discrete", "robust", "robust-model"):
             rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
         else:
             rows = gains.feedback_rows(design.omega[:n_c], R)
@@ -343,21 +450,21 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
         elif interval_steps:
             best = int(interval_steps)
         else:
-            top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
-            cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
-            scan = {}
-            for c in cands:
-                c = int(c)
+            def evaluate(c: int) -> tuple[float, float, bool]:
                 ra = closed_loop_radius(Ap, Bp, Cp, probe, c)
                 worst = worst_controlled_rate(Ap, Bp, Cp, probe, design_d.omega, n_c, late_max, c)
-                scan[c] = (ra, worst)
-            # Prefer intervals where no mode of the whole plant grows in any of the timings.
-            held = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL and v[1] > 0
-                    and all(closed_loop_radius(Ap, Bp, Cp, probe, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1))]
-            ok = held or [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
-            best = max(ok, key=lambda c: scan[c][1])
-            meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
-                                     for c, v in scan.items()}
+                # No mode of the whole plant grows in any of the timings (evaluated only where the
+                # nominal loop holds), nor on the model-robust check plants.
+                held = ra <= 1 + GROWTH_TOL and worst > 0 and all(
+                    closed_loop_radius(Ap, Bp, Cp, probe, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1)) \
+                    and _check_plants_hold(checks, probe, late_max, c)
+                return ra, worst, held
+
+            best, scan = stability.scan_intervals(
+                W, design.omega[0], dt, evaluate, lambda v: v[1],
+                tiers=(lambda v: v[2], lambda v: v[0] <= 1 + GROWTH_TOL), n=stability.RUNTIME_CANDIDATES)
+            meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1],
+                                              "holds_every_check": v[2]} for c, v in scan}
         meta["interval_steps"] = best
         meta["interval_s"] = best * dt
         return RuntimeDesign(A, B, C, L, K, vlim, best, meta)
@@ -372,15 +479,30 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     truth = truthmod.build(rig) if check_truth and rig.emulator else None
     At, Bt, Ct = plant_matrices(truth, dt, rig.sensors) if truth is not None else (None, None, None)
     auto = robust is not None and not (ob.control_modes or rig.control.modes)
-    def holds(d: RuntimeDesign, n_c: int) -> bool:
-        return _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max) and (
-            truth is None or closed_loop_radius(At, Bt, Ct, d) <= 1 + GROWTH_TOL)
+    model_warning = None
+
+    def failure(d: RuntimeDesign, n_c: int) -> str | None:
+        if not _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max):
+            return f"the whole loop on the design model grows or stops decaying with 0..{late_max} late samples or missed cycles"
+        bad = _check_plants_hold(checks, d, late_max, why=True)
+        if bad:
+            return f"the whole loop grows on the {bad}"
+        if truth is not None and closed_loop_radius(At, Bt, Ct, d) > 1 + GROWTH_TOL:
+            return "the whole loop grows on the [emulator] truth model (--check-truth)"
+        return None
 
     while True:
         d = assemble(n_c)
-        if not auto or holds(d, n_c):
+        if not auto:
             break
+        fail = failure(d, n_c)
+        if fail is None:
+            break
+        if bands is not None and n_c > max(m, 1):
+            why[n_c - 1] = f"dropped: with it controlled {fail}"
         if n_c <= max(m, 1):
+            if bands is not None:  # said in the report (meta["warnings_model"]) rather than hidden
+                model_warning = f"even with only mode(s) 1..{n_c} controlled {fail}"
             # No robust design passes every check: never worse than before issue 16, the sampled
             # LQR on the modes with eight samples a period (the old default), when its loop on the
             # truth model decays where the robust one's does not.
@@ -402,6 +524,15 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     d.meta["model_source"] = design.source  # where the design model came from (FE or an identification)
     d.meta["modes"] = mode_report(Ap, Bp, Cp, d, design_d.omega, design_d.zeta, n_c, n_o, late_max,
                                   None if robust is None else robust[2])
+    for i, row in enumerate(d.meta["modes"]):
+        if i >= n_c:
+            row["why_not_controlled"] = why.get(i, _why_default(row, rate, ob.gains))
+        if bands is not None and i < len(bands):
+            row["model_band"] = [float(bands[i][0]), float(bands[i][1])]
+    if bands is not None:
+        d.meta["model_check_failure"] = model_warning
+        d.meta["nyquist_margin"] = NYQUIST_MARGIN
+        d.meta["model_checks"] = [name for name, _ in checks]
     if truth is not None:
         rt = closed_loop_radius(At, Bt, Ct, d)
         d.meta["stability"]["truth"] = {"radius": rt, "stable": bool(rt <= 1 + GROWTH_TOL), "modes": truth.n_modes}
@@ -435,6 +566,23 @@ def worst_controlled_rate(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: 
     rates = [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, late=k)[:n_c] for k in range(late_max + 1)]
     rates += [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, cadence=c)[:n_c] for c in MISSED_CADENCES]
     return float(min(r.min() for r in rates))
+
+
+#: Late samples under which the model-robust check plants must not grow (the delay itself is
+#: checked on the design model up to late_samples; model error and one late sample together).
+CHECK_LATE = 1
+
+
+def _check_plants_hold(checks, d: RuntimeDesign, late_max: int, interval_steps: int | None = None,
+                       why: bool = False):
+    """Whether no mode grows on any of the model-robust check plants (``(name, (A, B, C))``, from
+    :func:`model_check_plants`) on time and up to ``CHECK_LATE`` samples late; with ``why`` the
+    first failing plant's description (None when all hold)."""
+    for name, (Ac, Bc, Cc) in checks:
+        for late in range(min(late_max, CHECK_LATE) + 1):
+            if closed_loop_radius(Ac, Bc, Cc, d, interval_steps, late) > 1 + GROWTH_TOL:
+                return (name + (" with a late setpoint" if late else "")) if why else False
+    return None if why else True
 
 
 def _holds(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int) -> bool:
@@ -521,10 +669,29 @@ def _amplifier(rig, rate: float, beam=None) -> dict | None:
         return None
 
 
-def _design_model(rig: Rig, model: ModalModel | None) -> ModalModel:
-    """``model`` checked against the rig's actuators and sensors, or the rig's FE model."""
+def converged_fe_model(rig: Rig, rate: float) -> ModalModel:
+    """The rig's FE model on a ``MESH_CHECK_REFINE`` times finer mesh (its own mass matrix),
+    truncated to as many modes as the rig's own mesh has, or to those below the loop rate
+    ``rate`` [Hz] when there are more: the design model of the model-robust gains. A mode
+    between the Nyquist frequency and the loop rate aliases onto the controlled band; left out
+    of the observer, it feeds the estimates of the modes it aliases onto (at 20 kHz the
+    cantilever's 11 kHz mode 7 grows on the lumped-mesh check plants). Why: the paper's 3-element lumped mesh is 15 % low on the cantilever's mode 1, 34 % on
+    mode 2, 46 % on mode 3; an observer on those frequencies feeds a plant's true mode 2 into its
+    mode-1 estimate, and the loop grows on a converged-mesh plant even with mode 1 alone
+    controlled (docs/RUNTIME_MODES.md). Up to 10 kHz the same observer size as the rig's mesh."""
+    t = truthmod.build(rig, EmulatorConfig(refine=MESH_CHECK_REFINE))
+    n = max(fe_model(rig).n_modes, int(np.sum(t.omega / (2 * np.pi) < rate)))
+    from .modal_model import from_truth
+
+    return from_truth(t, rig, {"kind": "fe", "rig": rig.name, "rig_source": str(rig.source),
+                               "refine": MESH_CHECK_REFINE}).truncated(n)
+
+
+def _design_model(rig: Rig, model: ModalModel | None, converged_rate: float | None = None) -> ModalModel:
+    """``model`` checked against the rig's actuators and sensors, or the rig's FE model (on the
+    converged mesh of :func:`converged_fe_model` at that loop rate when ``converged_rate``)."""
     if model is None:
-        return fe_model(rig)
+        return converged_fe_model(rig, converged_rate) if converged_rate else fe_model(rig)
     m, p = len(rig.beam.actuators), len(rig.sensors)
     if model.Bv.shape[1] != m or model.C.shape[0] != p:
         raise laws.DesignError(f"the model has {model.Bv.shape[1]} actuator(s) and {model.C.shape[0]} sensor(s), "

@@ -81,32 +81,60 @@ def check(plant: ModalModel, law: ModalLaw, dt: float, damping: float = 0.0, del
     return Stability(rho, steps * dt, steps)
 
 
-def interval_candidates(law: ModalLaw, omega_1: float, dt: float, n: int = 14) -> np.ndarray:
-    """Candidate time-sharing intervals [s], whole numbers of steps from one step up to the one
-    whose full cycle spans two periods of the fundamental ``omega_1`` [rad/s], spaced
-    geometrically."""
-    W = len(law.windows)
-    top = max(1, int(np.ceil(2 * (2 * np.pi / omega_1) / (W * dt))))
-    steps = np.unique(np.round(np.geomspace(1, top, n)).astype(int))
-    return steps * dt
+#: Candidate intervals of the offline study's scan (docs/STUDY.md's results were computed with 14).
+STUDY_CANDIDATES = 14
+#: Candidate intervals of the runtime design's scan: each candidate there costs a whole-loop
+#: evaluation per timing (nominal, 1..late_samples late, missed cycles), so fewer.
+RUNTIME_CANDIDATES = 12
+
+
+def interval_steps_candidates(n_windows: int, omega_1: float, dt: float, n: int = STUDY_CANDIDATES) -> np.ndarray:
+    """Candidate time-sharing intervals in whole loop steps of ``dt`` [s]: from one step up to the
+    one whose full cycle of ``n_windows`` windows spans two periods of the fundamental ``omega_1``
+    [rad/s], ``n`` of them spaced geometrically (rounded, duplicates removed). The one scan of the
+    study (:func:`choose_interval`) and of the runtime design (:func:`controller.runtime_design.build`)."""
+    top = max(1, int(np.ceil(2 * (2 * np.pi / omega_1) / (max(n_windows, 1) * dt))))
+    return np.unique(np.round(np.geomspace(1, top, n)).astype(int))
+
+
+def scan_intervals(n_windows: int, omega_1: float, dt: float, evaluate, rate, tiers=(), n: int = STUDY_CANDIDATES):
+    """The interval scan shared by the study and the runtime design: every candidate of
+    :func:`interval_steps_candidates` is evaluated once (``evaluate(steps)``, any result), and the
+    best by ``rate(result)`` (a decay rate [1/s], larger is better) is chosen among the candidates
+    of the first of ``tiers`` (predicates on the result, tried in order) that admits any, else
+    among all. Returns ``(best_steps, [(steps, result), ...])``.
+
+    Why a scan: the stability of a time-shared loop depends on the interval in a way no simple rule
+    captures (switching near modal periods pumps energy into the modes, as in parametric
+    resonance); the scan over the paper's cases (docs/STUDY.md) shows fixed rules of 1 or 10 steps
+    leave a third of them unstable. Ties go to the shorter interval (the first in the scan)."""
+    scan = [(int(c), evaluate(int(c))) for c in interval_steps_candidates(n_windows, omega_1, dt, n)]
+    pool = scan
+    for ok in tiers:
+        held = [x for x in scan if ok(x[1])]
+        if held:
+            pool = held
+            break
+    best = max(pool, key=lambda x: rate(x[1]))
+    return best[0], scan
+
+
+def interval_candidates(law: ModalLaw, omega_1: float, dt: float, n: int = STUDY_CANDIDATES) -> np.ndarray:
+    """Candidate time-sharing intervals [s] (:func:`interval_steps_candidates` times ``dt``)."""
+    return interval_steps_candidates(len(law.windows), omega_1, dt, n) * dt
 
 
 def choose_interval(plant: ModalModel, law: ModalLaw, dt: float, damping: float = 0.0,
                     delay_steps: int = 0) -> tuple[ModalLaw, list[tuple[float, Stability]]]:
     """The law with the candidate interval whose time-shared loop decays fastest (largest
-    ``decay_rate`` of the cycle map), and the whole scan. A law with one window is returned as is.
-
-    Why: the stability of a time-shared loop depends on the interval in a way no simple rule
-    captures (switching near modal periods pumps energy into the modes, as in parametric
-    resonance); the scan over the paper's cases (docs/STUDY.md) shows fixed rules of 1 or 10 steps
-    leave a third of them unstable, while this choice leaves only the over-aggressive R = 1."""
+    ``decay_rate`` of the cycle map), and the whole scan (:func:`scan_intervals`, no tiers: the
+    study reports unstable cases as they are). A law with one window is returned as is; with it
+    the study leaves only the over-aggressive R = 1 unstable."""
     from dataclasses import replace
 
     if len(law.windows) == 1:
         return replace(law, interval=dt), []
-    scan = []
-    for iv in interval_candidates(law, plant.omega[0], dt):
-        cand = replace(law, interval=float(iv))
-        scan.append((float(iv), check(plant, cand, dt, damping, delay_steps)))
-    best = max(scan, key=lambda s: s[1].decay_rate)
-    return replace(law, interval=best[0]), scan
+    best, scan = scan_intervals(len(law.windows), plant.omega[0], dt,
+                                lambda c: check(plant, replace(law, interval=float(c * dt)), dt, damping, delay_steps),
+                                lambda st: st.decay_rate, n=STUDY_CANDIDATES)
+    return replace(law, interval=float(best * dt)), [(float(c * dt), st) for c, st in scan]
