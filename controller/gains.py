@@ -204,6 +204,9 @@ def band_robust_rows(omega: np.ndarray, R: float, dt: float, late_samples: int, 
     ``bands[i] = (lo, hi)`` of mode ``i`` (:func:`worst_band_rate`), and that worst rate [1/s].
     The same grid search as :func:`robust_feedback_rows`."""
     w_all = np.asarray(omega, float)
+    key = (tuple(w_all.tolist()), float(R), float(dt), int(late_samples), tuple(map(tuple, bands[:len(w_all)])), float(zeta))
+    if key in _BAND_CACHE:  # a pure function of its arguments, costly (seconds), asked for again and again
+        return tuple(a.copy() for a in _BAND_CACHE[key])
     kpL, kvL = discrete_feedback_rows(w_all, R, dt)
     kp_out, kv_out, rate_out = np.empty_like(w_all), np.empty_like(w_all), np.empty_like(w_all)
     for i, w in enumerate(w_all):
@@ -230,4 +233,8 @@ def band_robust_rows(omega: np.ndarray, R: float, dt: float, late_samples: int, 
             lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 9), -3.0, 0.0)
             ph = np.linspace(p0 - dph, p0 + dph, 9)
         rate_out[i], kp_out[i], kv_out[i] = best
+    _BAND_CACHE[key] = (kp_out.copy(), kv_out.copy(), rate_out.copy())
     return kp_out, kv_out, rate_out
+
+
+_BAND_CACHE: dict = {}

@@ -279,6 +279,9 @@ def model_check_plants(rig: Rig, dt: float) -> list[tuple[str, tuple[np.ndarray,
     for mass in ("lumped", "consistent"):
         cfg = EmulatorConfig(refine=MESH_CHECK_REFINE, mass_matrix=mass, damping=(ZETA_CHECK,))
         t = truthmod.build(rig, cfg)
+        # Modes above CHECK_BAND loop rates left out: their modal gains and per-sample decay
+        # make their spillover negligible next to the aliased modes below (and they cost most).
+        t = _truncated(t, max(1, int(np.sum(t.omega * dt / (2 * np.pi) < CHECK_BAND))))
         for s in np.linspace(1 - MODEL_TOLERANCE, 1 + MODEL_TOLERANCE, CHECK_SCALINGS):
             ts = replace(t, omega=t.omega * s)
             out.append((f"{MESH_CHECK_REFINE}x finer {mass}-mass mesh x{s:.3f}", plant_matrices(ts, dt, rig.sensors)))
@@ -289,6 +292,9 @@ def model_check_plants(rig: Rig, dt: float) -> list[tuple[str, tuple[np.ndarray,
 #: mis-modelled mode turns its loop phase continuously with the frequency error, so a sparse grid
 #: misses unstable ones; five points (steps of 5 %) keep a design's build to seconds.
 CHECK_SCALINGS = 5
+
+#: Check plants keep their modes below this many loop rates.
+CHECK_BAND = 4.0
 
 #: Modal damping of the check plants: the low end of a steel beam's (docs: robustness.ZETA_FLOOR).
 ZETA_CHECK = 0.001
@@ -399,12 +405,15 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     # model band stands for, computable on a bench (no [emulator] table).
     checks = model_check_plants(rig, dt) if bands is not None else []
 
-    def assemble(n_c: int, lqr: bool = False) -> RuntimeDesign:
+    def assemble(n_c: int, lqr: bool = False, top_authority: float = 1.0) -> RuntimeDesign:
         """Law, windows and interval for the first ``n_c`` modes (``lqr``: the sampled LQR gains
-        even when the robust ones were asked for: the fallback)."""
+        even when the robust ones were asked for: the fallback; ``top_authority``: the highest
+        controlled mode's gains scaled by that)."""
         # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
         if robust is not None and not lqr:
-            rows = (robust[0][:n_c], robust[1][:n_c])
+            sc = np.ones(n_c)
+            sc[-1] = top_authority
+            rows = (robust[0][:n_c] * sc, robust[1][:n_c] * sc)
         elif ob.gains in ("discrete", "robust", "robust-model"):
             rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
         else:
@@ -491,6 +500,7 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             return "the whole loop grows on the [emulator] truth model (--check-truth)"
         return None
 
+    authority = np.ones(n_all)
     while True:
         d = assemble(n_c)
         if not auto:
@@ -498,6 +508,17 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
         fail = failure(d, n_c)
         if fail is None:
             break
+        if bands is not None and n_c > 1:
+            # Lower authority on the mode whose model fails the checks before giving it up: its
+            # gains at a half, then a quarter (still decaying in its band: the band loop is
+            # linear in the gains' size only to first order, so the rate is re-checked).
+            for a in TOP_AUTHORITY:
+                d_a = assemble(n_c, top_authority=a)
+                if failure(d_a, n_c) is None:
+                    d, fail, authority[n_c - 1] = d_a, None, a
+                    break
+            if fail is None:
+                break
         if bands is not None and n_c > max(m, 1):
             why[n_c - 1] = f"dropped: with it controlled {fail}"
         if n_c <= max(m, 1):
@@ -529,6 +550,8 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             row["why_not_controlled"] = why.get(i, _why_default(row, rate, ob.gains))
         if bands is not None and i < len(bands):
             row["model_band"] = [float(bands[i][0]), float(bands[i][1])]
+            if i < n_c:
+                row["authority"] = float(authority[i])
     if bands is not None:
         d.meta["model_check_failure"] = model_warning
         d.meta["nyquist_margin"] = NYQUIST_MARGIN
@@ -567,6 +590,10 @@ def worst_controlled_rate(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: 
     rates += [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, cadence=c)[:n_c] for c in MISSED_CADENCES]
     return float(min(r.min() for r in rates))
 
+
+#: Gain scalings tried, in order, on the highest controlled mode of a model-robust design whose
+#: whole loop fails a check, before that mode is left observed only.
+TOP_AUTHORITY = (0.5, 0.25)
 
 #: Late samples under which the model-robust check plants must not grow (the delay itself is
 #: checked on the design model up to late_samples; model error and one late sample together).

@@ -253,7 +253,7 @@ class ObserverConfig(Table):
                                 doc="modal force intensity, N/sqrt(kg) per sqrt(Hz)")
     measurement_noise: float = spec(float, 0.0, nonneg=True, lo=1e-15, hi=10.0, unit="(m/m or m)", zero_ok=True,
                                     doc="RMS (0 = from each sensor's noise and resolution)")
-    gains: str = spec(str, "discrete", choices=("discrete", "robust", "robust-model", "continuous"),
+    gains: str = spec(str, "robust-model", choices=("discrete", "robust", "robust-model", "continuous"),
                       doc="the sampled LQR, robust to late_samples late setpoints (opt-in), or the paper's eqs. 22-23")
     late_samples: int = spec(int, 3, choices=(0, 1, 2, 3),
                              doc="setpoint delay beyond the predicted sample a robust design tolerates")
