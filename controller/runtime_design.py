@@ -714,6 +714,24 @@ def converged_fe_model(rig: Rig, rate: float) -> ModalModel:
                                "refine": MESH_CHECK_REFINE}).truncated(n)
 
 
+def default_model(rig: Rig, rate: float | None = None) -> ModalModel:
+    """The design model :func:`build` uses without ``model``: the converged-mesh FE model
+    (:func:`converged_fe_model`) with the default "robust-model" gains, else the rig's own FE model."""
+    rate = float(rate or rig.control.rate)
+    return _design_model(rig, None, rate if rig.observer_config.gains == "robust-model" else None)
+
+
+def design_truth(rig: Rig, d: RuntimeDesign):
+    """The design's own FE model as a truth model (:class:`plant_emulator.truth.TruthModel`, the
+    emulator's stepper can run it): the mesh it was designed on (``meta["model_source"]``),
+    truncated to its observer's modes. For tests and checks of the loop on its exact model."""
+    src = d.meta.get("model_source", {})
+    if src.get("kind") != "fe":
+        raise ValueError("the design's model is not an FE model")
+    t = truthmod.build(rig, EmulatorConfig(refine=int(src.get("refine", 1))))
+    return _truncated(t, d.n_states // 2) if src.get("refine", 1) != 1 else t
+
+
 def _design_model(rig: Rig, model: ModalModel | None, converged_rate: float | None = None) -> ModalModel:
     """``model`` checked against the rig's actuators and sensors, or the rig's FE model (on the
     converged mesh of :func:`converged_fe_model` at that loop rate when ``converged_rate``)."""

@@ -137,13 +137,14 @@ def test_identify_two_actuators_driven_in_turn():
 
 
 def test_design_from_a_model_equals_the_fe_design_for_the_fe_model(fe_design):
-    """build(model=fe_model(rig)) is the FE design, array for array."""
+    """build(model=default_model(rig)) is the FE design, array for array (the default model is
+    the converged-mesh FE model of the default "robust-model" gains, issue 16)."""
     from controller import runtime_design as rd
     from controller.modal_model import fe_model
     from plant_emulator import rig as rigmod
 
     r = rigmod.load(RIG)
-    d2 = rd.build(r, model=fe_model(r))
+    d2 = rd.build(r, model=rd.default_model(r))
     for k in ("A", "B", "C", "L", "K"):
         np.testing.assert_array_equal(getattr(d2, k), getattr(fe_design, k))
     assert d2.meta["model_source"]["kind"] == "fe"
@@ -172,8 +173,10 @@ def test_robustness_reads_back_the_design_model(fe_design):
     from controller.modal_model import fe_model
     from plant_emulator import rig as rigmod
 
+    from controller import runtime_design as rd
+
     omega, zeta, Bv, Cu = robustness.design_plant(fe_design)
-    fe = fe_model(rigmod.load(RIG))
+    fe = rd.default_model(rigmod.load(RIG))
     np.testing.assert_allclose(omega, fe.omega, rtol=1e-12)
     np.testing.assert_allclose(Bv, fe.Bv, rtol=1e-9)
     np.testing.assert_allclose(Cu, fe.C, rtol=1e-12)
@@ -182,16 +185,22 @@ def test_robustness_reads_back_the_design_model(fe_design):
 def test_robustness_ranges(fe_design):
     """Nominal plant stable and decaying (its decay rate is the design's controlled-mode rate);
     reversing an actuator's sign destabilises the loop; the ranges bracket 1 and are not all of the
-    grid (a 20 % stiffer beam breaks this design)."""
+    grid (before issue 16 a 20 % stiffer beam broke the design; the model-robust design on the
+    converged mesh holds to x1.2 and breaks below x0.9)."""
     from controller import robustness
 
     rob = fe_design.meta["robustness"]
     assert rob["freq_range"][0] <= 1.0 <= rob["freq_range"][1]
     assert rob["gain_range"][0] <= 1.0 <= rob["gain_range"][1]
     assert not rob["negative_gain_stable"]
-    assert rob["freq_range"][1] < 1.2
+    assert rob["freq_range"][0] > 0.8 or rob["freq_range"][1] < 1.2
     st = fe_design.meta["stability"]["design"]
-    assert rob["nominal_decay_rate"] == pytest.approx(st["controlled_decay_rate"], rel=0.1)  # floor 0.001 adds a little
+    # The grid's damping floor adds to each mode's rate at most about its own zeta w: bracket the
+    # nominal rate by the design's and the design's plus the floor's share on its fastest
+    # controlled mode (10 % slack for the coupling through the observer).
+    w_top = 2 * np.pi * fe_design.meta["frequencies_hz"][fe_design.meta["control_modes"] - 1]
+    assert st["controlled_decay_rate"] * 0.9 <= rob["nominal_decay_rate"] <= (
+        st["controlled_decay_rate"] + 1.1 * robustness.ZETA_FLOOR * w_top)
     gi, fi = rob["gain_scales"].index(-1.0), rob["freq_scales"].index(1.0)
     assert not rob["stable"][gi][fi]
     lines = robustness.describe(rob)
@@ -203,12 +212,18 @@ def test_control_check_against_a_measured_model(fe_design, truth):
     from controller.modal_model import fe_model
     from plant_emulator import rig as rigmod
 
-    fe = fe_model(rigmod.load(RIG))
+    from controller import runtime_design as rd
+
+    fe = rd.default_model(rigmod.load(RIG))
     plant = robustness.design_plant(fe_design)
     rob = fe_design.meta["robustness"]
     assert robustness.check_against(rob, fe_design.meta, plant, fe) is None
-    why = robustness.check_against(rob, fe_design.meta, plant, truth)
-    assert why and "mode 2" in why and "x1.41" in why
+    # The design model is the converged mesh (issue 16): the mismatched truth's modes lie within
+    # x0.93 of it, inside the stable range; the paper's 3-element mesh (mode 2 at 570 Hz against
+    # 859 Hz) does not.
+    assert robustness.check_against(rob, fe_design.meta, plant, truth) is None
+    why = robustness.check_against(rob, fe_design.meta, plant, fe_model(rigmod.load(RIG)))
+    assert why and "mode 2" in why and "x0.66" in why
     flipped = fe.scaled(gain=-1.0)
     assert "gain is x-1.00" in robustness.check_against(rob, fe_design.meta, plant, flipped)
 

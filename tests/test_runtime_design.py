@@ -95,7 +95,7 @@ def test_control_refuses_a_bad_design_file(tmp_path, cli):
 def test_observer_tracks_the_exact_plant(rig, design):
     """Noise-free samples of the emulator's exact stepper (the design model itself): after 40 ms
     the estimated modal state matches the truth to 1e-3 of its amplitude."""
-    truth = truthmod.build(rig, EmulatorConfig())
+    truth = rd.design_truth(rig, design)
     C = output_matrix(truth, rig.sensors)
     st = truthmod.Stepper(truth, design.dt, C=C)
     st.set_state(np.r_[3e-6, -1e-6, 5e-7, 2e-7, 1e-7, 0.0], np.zeros(6))
@@ -114,7 +114,7 @@ def test_observer_tracks_the_exact_plant(rig, design):
 def test_loop_arithmetic_is_the_stability_models_closed_loop(rig, design):
     """The controller's update + the exact plant (no noise, no clamp) step by step against the
     linear closed-loop map used by the stability check: two code paths, one loop, to 1e-9."""
-    truth = truthmod.build(rig, EmulatorConfig())
+    truth = rd.design_truth(rig, design)
     Ap, Bp, Cp = rd.plant_matrices(truth, design.dt, rig.sensors)
     st = truthmod.Stepper(truth, design.dt, C=output_matrix(truth, rig.sensors))
     q0 = np.r_[2e-6, 1e-6, 0, 0, 0, 0]

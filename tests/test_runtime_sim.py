@@ -147,12 +147,20 @@ rate = 20000.0
 def test_sensor_on_a_node_line_is_reported_by_design_and_simulate(tmp_path, cli):
     """A symmetric clamped-clamped beam with its only sensor at midspan: the antisymmetric modes
     (2 and 4 at least) have a node there, so the observer cannot move their poles. Without
-    --skip-singular the design refuses (a window is singular); with it, both commands warn."""
+    --skip-singular the design refuses (a window is singular) when the law controls the modes
+    whose windows are singular (the "discrete" gains' choice: every mode with eight samples a
+    period); the default model-robust choice (issue 16) may stop below them, and then its windows
+    are regular. With --skip-singular, both commands warn."""
     p = tmp_path / "cc.toml"
-    p.write_text(NODE_LINE)
+    p.write_text(NODE_LINE + '\n[observer]\ngains = "discrete"\n')
     out = tmp_path / "cc.npz"
     r = cli("design", str(p), "-o", str(out))
     assert r.returncode == 2 and "singular" in r.stderr and "Traceback" not in r.stderr
+    p.write_text(NODE_LINE)
+    r = cli("design", str(p), "-o", str(out), "--json")
+    assert (r.returncode == 2 and "singular" in r.stderr) or (
+        r.returncode == 0 and max(json.loads(r.stdout)["window_condition"]) < 1e6), r.stderr
+    assert "Traceback" not in r.stderr
     r = cli("design", str(p), "-o", str(out), "--skip-singular", "--json", check=True)
     meta = json.loads(r.stdout)
     # Either the singular window is left out of the cycle (and said so), or the delay-robust mode
