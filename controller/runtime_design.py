@@ -553,6 +553,22 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
             if i < n_c:
                 row["authority"] = float(authority[i])
     if bands is not None:
+        # Spillover into the check plants' modes above the Nyquist frequency (the bound stated
+        # for a plant the design does not know): the smallest ratio of closed- to open-loop decay
+        # rate over those modes and 0..late timings, on the nominal converged meshes.
+        ratios, radii = [], []
+        for name, (Ac_, Bc_, Cc_) in checks:
+            radii.append(closed_loop_radius(Ac_, Bc_, Cc_, d))
+            if name.endswith("x1.000"):
+                mass = "consistent" if "consistent" in name else "lumped"
+                t = truthmod.build(rig, EmulatorConfig(refine=MESH_CHECK_REFINE, mass_matrix=mass, damping=(ZETA_CHECK,)))
+                t = _truncated(t, Ac_.shape[0] // 2)
+                ratios.append(spillover_ratio(mode_report(Ac_, Bc_, Cc_, d, t.omega, t.zeta, n_c, n_o, late_max)))
+        ratios = [x for x in ratios if x is not None]
+        d.meta["stability"]["check_plants"] = {
+            "plants": [name for name, _ in checks], "max_radius": float(max(radii)) if radii else None,
+            "stable": bool(radii and max(radii) <= 1 + GROWTH_TOL),
+            "above_nyquist_min_rate_ratio": float(min(ratios)) if ratios else None}
         d.meta["model_check_failure"] = model_warning
         d.meta["nyquist_margin"] = NYQUIST_MARGIN
         d.meta["model_checks"] = [name for name, _ in checks]

@@ -66,6 +66,10 @@ def mode_table(modes: list[dict], which: str, late: int) -> list[str]:
         out.append(f"    {r['mode']:3d} {r['frequency_hz']:8.1f} Hz {r['samples_per_period']:6.1f} samples/period "
                    f"{r['role']:13s}{' (above Nyquist)' if r['above_nyquist'] else '':16s} "
                    f"{r['open_loop_decay_rate_per_s']:7.1f} -> {lat}")
+    whys = [(r["mode"], r["why_not_controlled"]) for r in shown if r.get("why_not_controlled")]
+    if whys and which == "design model":
+        out.append("  why a mode is not controlled:")
+        out += [f"    {k:3d}: {w}" for k, w in whys]
     rest = modes[len(shown):]
     if rest and any(r["open_loop_decay_rate_per_s"] > 0 and r.get("resolved", True) for r in rest):
         ratio = min(min([r["decay_rate_per_s"], *r["late_decay_rates_per_s"]]) / r["open_loop_decay_rate_per_s"]
