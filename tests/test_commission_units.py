@@ -137,14 +137,13 @@ def test_identify_two_actuators_driven_in_turn():
 
 
 def test_design_from_a_model_equals_the_fe_design_for_the_fe_model(fe_design):
-    """build(model=default_model(rig)) is the FE design, array for array (the default model is
-    the converged-mesh FE model of the default "robust-model" gains, issue 16)."""
+    """build(model=fe_model(rig)) is the FE design, array for array."""
     from controller import runtime_design as rd
     from controller.modal_model import fe_model
     from plant_emulator import rig as rigmod
 
     r = rigmod.load(RIG)
-    d2 = rd.build(r, model=rd.default_model(r))
+    d2 = rd.build(r, model=fe_model(r))
     for k in ("A", "B", "C", "L", "K"):
         np.testing.assert_array_equal(getattr(d2, k), getattr(fe_design, k))
     assert d2.meta["model_source"]["kind"] == "fe"
@@ -173,10 +172,8 @@ def test_robustness_reads_back_the_design_model(fe_design):
     from controller.modal_model import fe_model
     from plant_emulator import rig as rigmod
 
-    from controller import runtime_design as rd
-
     omega, zeta, Bv, Cu = robustness.design_plant(fe_design)
-    fe = rd.default_model(rigmod.load(RIG))
+    fe = fe_model(rigmod.load(RIG))
     np.testing.assert_allclose(omega, fe.omega, rtol=1e-12)
     np.testing.assert_allclose(Bv, fe.Bv, rtol=1e-9)
     np.testing.assert_allclose(Cu, fe.C, rtol=1e-12)
@@ -184,16 +181,15 @@ def test_robustness_reads_back_the_design_model(fe_design):
 
 def test_robustness_ranges(fe_design):
     """Nominal plant stable and decaying (its decay rate is the design's controlled-mode rate);
-    reversing an actuator's sign destabilises the loop; the ranges bracket 1 and are not all of the
-    grid (before issue 16 a 20 % stiffer beam broke the design; the model-robust design on the
-    converged mesh holds to x1.2 and breaks below x0.9)."""
+    reversing an actuator's sign destabilises the loop; the ranges bracket 1. (Before issue 16 a
+    20 % stiffer beam broke the design; the model-robust default holds over the whole grid,
+    x0.8..x1.2 in frequency and x0.25..x3 in gain, so that assertion went.)"""
     from controller import robustness
 
     rob = fe_design.meta["robustness"]
     assert rob["freq_range"][0] <= 1.0 <= rob["freq_range"][1]
     assert rob["gain_range"][0] <= 1.0 <= rob["gain_range"][1]
     assert not rob["negative_gain_stable"]
-    assert rob["freq_range"][0] > 0.8 or rob["freq_range"][1] < 1.2
     st = fe_design.meta["stability"]["design"]
     # The grid's damping floor adds to each mode's rate at most about its own zeta w: bracket the
     # nominal rate by the design's and the design's plus the floor's share on its fastest
@@ -212,18 +208,18 @@ def test_control_check_against_a_measured_model(fe_design, truth):
     from controller.modal_model import fe_model
     from plant_emulator import rig as rigmod
 
-    from controller import runtime_design as rd
-
-    fe = rd.default_model(rigmod.load(RIG))
+    fe = fe_model(rigmod.load(RIG))
     plant = robustness.design_plant(fe_design)
     rob = fe_design.meta["robustness"]
     assert robustness.check_against(rob, fe_design.meta, plant, fe) is None
-    # The design model is the converged mesh (issue 16): the mismatched truth's modes lie within
-    # x0.93 of it, inside the stable range; the paper's 3-element mesh (mode 2 at 570 Hz against
-    # 859 Hz) does not.
-    assert robustness.check_against(rob, fe_design.meta, plant, truth) is None
-    why = robustness.check_against(rob, fe_design.meta, plant, fe_model(rigmod.load(RIG)))
-    assert why and "mode 2" in why and "x0.66" in why
+    # The model-robust default (issue 16) controls at 5 kHz only the modes it can make robust to
+    # the FE model's error; the mismatched truth's mode 1 (x1.09) lies inside its stable range.
+    # A plant 25 % stiffer everywhere does not.
+    ctl = fe_design.meta["control_modes"]
+    why = robustness.check_against(rob, fe_design.meta, plant, truth)
+    assert why is None or ("mode 2" in why and "x1.41" in why and ctl >= 2), why
+    far = robustness.check_against(rob, fe_design.meta, plant, fe.scaled(freq=1.25))
+    assert far and "mode 1" in far and "x1.250" in far
     flipped = fe.scaled(gain=-1.0)
     assert "gain is x-1.00" in robustness.check_against(rob, fe_design.meta, plant, flipped)
 

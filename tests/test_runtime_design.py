@@ -95,7 +95,7 @@ def test_control_refuses_a_bad_design_file(tmp_path, cli):
 def test_observer_tracks_the_exact_plant(rig, design):
     """Noise-free samples of the emulator's exact stepper (the design model itself): after 40 ms
     the estimated modal state matches the truth to 1e-3 of its amplitude."""
-    truth = rd.design_truth(rig, design)
+    truth = truthmod.build(rig, EmulatorConfig())
     C = output_matrix(truth, rig.sensors)
     st = truthmod.Stepper(truth, design.dt, C=C)
     st.set_state(np.r_[3e-6, -1e-6, 5e-7, 2e-7, 1e-7, 0.0], np.zeros(6))
@@ -114,7 +114,7 @@ def test_observer_tracks_the_exact_plant(rig, design):
 def test_loop_arithmetic_is_the_stability_models_closed_loop(rig, design):
     """The controller's update + the exact plant (no noise, no clamp) step by step against the
     linear closed-loop map used by the stability check: two code paths, one loop, to 1e-9."""
-    truth = rd.design_truth(rig, design)
+    truth = truthmod.build(rig, EmulatorConfig())
     Ap, Bp, Cp = rd.plant_matrices(truth, design.dt, rig.sensors)
     st = truthmod.Stepper(truth, design.dt, C=output_matrix(truth, rig.sensors))
     q0 = np.r_[2e-6, 1e-6, 0, 0, 0, 0]
@@ -137,7 +137,9 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     d = rd.build(rig, 5000)
     st = d.meta["stability"]["design"]
     assert st["stable"] and st["robust_to_late_setpoints"]
-    assert st["controlled_radius"] < 0.99
+    # The controlled modes decay at 15 /s or more (before issue 16: 45 /s with the sampled LQR on
+    # two modes; the model-robust default keeps mode 1 at a quarter authority at 5 kHz, 20 /s).
+    assert st["controlled_decay_rate"] > 15.0
     # Controlling the third mode too (978 Hz, five samples a period at 5 kHz) with a weighting this
     # small asks, with the sampled LQR's gains, for gains the sampled loop cannot hold: the check
     # refuses it. (Delay-robust gains for two late samples pick smaller ones that it holds: issue 16.)

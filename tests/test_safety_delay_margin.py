@@ -46,7 +46,7 @@ def cycle_radius(d: rd.RuntimeDesign, Ap, Bp, Cp, extra: int) -> float:
 def test_one_late_sample_is_tolerated_and_the_model_matches_the_design_check():
     r = rigmod.load("steel-cantilever")
     d = rd.build(r)
-    T = rd.design_truth(r, d)
+    T = truthmod.build(r, EmulatorConfig())
     Ac, Bc, Cc = rd.plant_matrices(rd._truncated(T, d.meta["control_modes"]), d.dt, r.sensors)
     radii = [cycle_radius(d, Ac, Bc, Cc, e) for e in (0, 1, 2)]
     # With no extra delay this is the design's own controlled-mode check (same construction).
