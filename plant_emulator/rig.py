@@ -232,17 +232,21 @@ class ObserverConfig(Table):
     the loop rate; at least the controlled ones). ``control_modes``: modes the runtime law controls (0 = chosen by the
     gains: see below; at least one per actuator). ``process_noise``: RMS modal force disturbance intensity
     [N/sqrt(kg) per sqrt(Hz)] on each mode. ``measurement_noise``: RMS sensor noise in the
-    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``: "discrete"
-    (default: LQR of the sampled modal model on the modes with at least eight samples a period),
-    "robust" (per mode the gains, no larger than the sampled LQR's, that damp it fastest in the
-    worst of 0..``late_samples`` late setpoints; the law then controls every mode below the Nyquist
-    frequency that such gains damp) or "continuous" (the paper's eqs. 22-23 as they are).
-    ``late_samples``: setpoint delay beyond the predicted sample a "robust" design must tolerate
-    (0-3, default 3). "discrete" stays the default because it is the one that holds on a plant
-    unlike its model: simulated on the mismatched plant of issue 16 (refine 10, consistent mass,
-    damping 0.003, stiffness -10 %, mass +5 %) the built-in cantilever's discrete design attenuates
-    the tip 2.7x, the robust one with late_samples = 3 diverges (0.03x), with 2 gives 4.2x but was
-    driven to the clamp in demo runs on a loaded host (docs/RUNTIME_MODES.md)."""
+    readings' units (0 = from each sensor's ``noise`` and ``resolution``). ``gains``:
+    "robust-model" (default, issue 16: every mode below 0.9 x the Nyquist frequency is a candidate;
+    per mode the gains, no larger than the sampled LQR's, that decay it fastest in the worst of its
+    model band (the FE model's mesh error against a converged mesh, +-10 %) and 0..2 late
+    setpoints; the law controls the leading modes such gains damp whose whole loop also holds on
+    the converged-mesh and own-mesh check plants at 0.2 % damping, at reduced authority on the
+    top mode if need be), "discrete" (LQR of the sampled modal model on the modes with at least
+    eight samples a period, the default before issue 16), "robust" (the delay-robust gains for
+    0..``late_samples`` late setpoints, no model band) or "continuous" (the paper's eqs. 22-23 as
+    they are). ``late_samples``: setpoint delay beyond the predicted sample a "robust" design must
+    tolerate (0-3, default 3; "robust-model" uses at most 2). Simulated on the mismatched plant of
+    issue 16 (refine 10, consistent mass, damping 0.003, stiffness -10 %, mass +5 %), the
+    "discrete" design of the built-in cantilever at 5 kHz decays on time but grows with one late
+    setpoint (cycle radius 1.09), "robust" with late_samples = 3 diverges; "robust-model" decays
+    on it with 0, 1 and 2 late setpoints at 5, 10 and 20 kHz (docs/RUNTIME_MODES.md)."""
 
     TABLE = "observer"
     modes: int = spec(int, 0, nonneg=True, note="at most the beam's free DOFs",
@@ -254,7 +258,7 @@ class ObserverConfig(Table):
     measurement_noise: float = spec(float, 0.0, nonneg=True, lo=1e-15, hi=10.0, unit="(m/m or m)", zero_ok=True,
                                     doc="RMS (0 = from each sensor's noise and resolution)")
     gains: str = spec(str, "robust-model", choices=("discrete", "robust", "robust-model", "continuous"),
-                      doc="the sampled LQR, robust to late_samples late setpoints (opt-in), or the paper's eqs. 22-23")
+                      doc="delay- and model-robust (default), the sampled LQR, delay-robust only, or the paper's eqs. 22-23")
     late_samples: int = spec(int, 3, choices=(0, 1, 2, 3),
                              doc="setpoint delay beyond the predicted sample a robust design tolerates")
 
