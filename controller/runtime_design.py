@@ -16,16 +16,17 @@ held over ``[t_k, t_k+1]`` is the one commanded after ``y_k-1``. So after ``y_k`
 predicts ``x_k+1`` with that voltage and commands ``v_k+1 = -K x_k+1`` for the next interval: the
 one-sample delay is compensated by prediction.
 
-Which modes the law controls (issue 16): with ``[observer] gains = "robust"`` (the default) each
-mode gets the gains, no larger than the sampled LQR's for the rig's ``R``, that decay it fastest in
-the worst of 0..``late_samples`` (default 2) setpoints arriving late (:func:`controller.gains.
-robust_feedback_rows`); the law time-shares every mode below the Nyquist frequency that such gains
-damp at an equivalent damping ratio of at least ``MIN_ROBUST_DAMPING``. No feedback can do that
-above ``f_s / (2 late_samples)`` (a sixth of the loop rate for the default three late samples, a
-quarter for two), so that is the margin below Nyquist in practice: for the steel cantilever modes
-1-2 at 5 kHz (1-3 with ``late_samples = 2``), 1-4 at 10 kHz, 1-5 at 20 kHz. The choice is checked on the whole loop (observer, windows,
-spillover, 0..late_samples late) and on the emulator's truth model when the rig has one; a mode
-that fails either check is dropped from the top. Every mode's decay rate, controlled or not, is in
+Which modes the law controls (issue 16): with ``[observer] gains = "robust-model"`` (the
+default) every mode below ``f_s / 2 * (1 - NYQUIST_MARGIN)`` is a candidate; each gets the gains,
+no larger than the sampled LQR's, that decay it fastest in the worst of its model band (the FE
+mesh's error against a converged mesh of the rig's beam, +-MODEL_TOLERANCE) and 0..2 late
+setpoints (:func:`controller.gains.band_robust_rows`); the law time-shares the leading modes such
+gains damp at ``MIN_ROBUST_DAMPING`` whose whole loop also decays on the design model (0..2 late,
+missed cycles) and grows on none of the check plants (:func:`model_check_plants`), the top mode at
+reduced authority if need be; every other mode is observed only, with its reason in
+``meta["modes"][i]["why_not_controlled"]``. ``gains = "robust"`` (delay only, no model band) and
+"discrete" (the sampled LQR on the modes with eight samples a period) are the earlier rules
+(docs/RUNTIME_MODES.md). Every mode's decay rate, controlled or not, is in
 ``meta["modes"]`` (and ``meta["truth_modes"]``): :func:`mode_report`.
 """
 from __future__ import annotations
