@@ -16,16 +16,17 @@ held over ``[t_k, t_k+1]`` is the one commanded after ``y_k-1``. So after ``y_k`
 predicts ``x_k+1`` with that voltage and commands ``v_k+1 = -K x_k+1`` for the next interval: the
 one-sample delay is compensated by prediction.
 
-Which modes the law controls (issue 16): with ``[observer] gains = "robust"`` (the default) each
-mode gets the gains, no larger than the sampled LQR's for the rig's ``R``, that decay it fastest in
-the worst of 0..``late_samples`` (default 2) setpoints arriving late (:func:`controller.gains.
-robust_feedback_rows`); the law time-shares every mode below the Nyquist frequency that such gains
-damp at an equivalent damping ratio of at least ``MIN_ROBUST_DAMPING``. No feedback can do that
-above ``f_s / (2 late_samples)`` (a sixth of the loop rate for the default three late samples, a
-quarter for two), so that is the margin below Nyquist in practice: for the steel cantilever modes
-1-2 at 5 kHz (1-3 with ``late_samples = 2``), 1-4 at 10 kHz, 1-5 at 20 kHz. The choice is checked on the whole loop (observer, windows,
-spillover, 0..late_samples late) and on the emulator's truth model when the rig has one; a mode
-that fails either check is dropped from the top. Every mode's decay rate, controlled or not, is in
+Which modes the law controls (issue 16): with ``[observer] gains = "robust-model"`` (the
+default) every mode below ``f_s / 2 * (1 - NYQUIST_MARGIN)`` is a candidate; each gets the gains,
+no larger than the sampled LQR's, that decay it fastest in the worst of its model band (the FE
+mesh's error against a converged mesh of the rig's beam, +-MODEL_TOLERANCE) and 0..2 late
+setpoints (:func:`controller.gains.band_robust_rows`); the law time-shares the leading modes such
+gains damp at ``MIN_ROBUST_DAMPING`` whose whole loop also decays on the design model (0..2 late,
+missed cycles) and grows on none of the check plants (:func:`model_check_plants`), the top mode at
+reduced authority if need be; every other mode is observed only, with its reason in
+``meta["modes"][i]["why_not_controlled"]``. ``gains = "robust"`` (delay only, no model band) and
+"discrete" (the sampled LQR on the modes with eight samples a period) are the earlier rules
+(docs/RUNTIME_MODES.md). Every mode's decay rate, controlled or not, is in
 ``meta["modes"]`` (and ``meta["truth_modes"]``): :func:`mode_report`.
 """
 from __future__ import annotations
@@ -40,7 +41,7 @@ from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zo
 from plant_emulator.rig import EmulatorConfig, Rig
 from plant_emulator.sensors import output_matrix
 
-from . import gains, laws
+from . import gains, laws, stability
 from .modal_model import ModalModel, fe_model
 from .design_file import DesignFileError, RuntimeDesign  # noqa: F401 (re-exported: the file format lives there)
 
@@ -215,14 +216,113 @@ def default_control_modes(omega: np.ndarray, rate: float, m: int) -> int:
 MIN_ROBUST_DAMPING = 0.002
 
 
-def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float, m: int) -> int:
-    """The leading modes below the Nyquist frequency ``rate / 2`` whose delay-robust worst decay
-    rate ``worst_rate`` [1/s] is at least ``MIN_ROBUST_DAMPING * omega`` (a prefix: the
-    time-sharing windows are consecutive modes); at least ``m``."""
+def robust_control_modes(omega: np.ndarray, worst_rate: np.ndarray, rate: float, m: int,
+                         limit_hz: float | None = None) -> int:
+    """The leading modes below ``limit_hz`` (default the Nyquist frequency ``rate / 2``) whose
+    robust worst decay rate ``worst_rate`` [1/s] is at least ``MIN_ROBUST_DAMPING * omega`` (a
+    prefix: the time-sharing windows are consecutive modes); at least ``m``."""
     w = np.asarray(omega, float)[:len(worst_rate)]
-    ok = (w / (2 * np.pi) < rate / 2) & (np.asarray(worst_rate) >= MIN_ROBUST_DAMPING * w)
+    lim = rate / 2 if limit_hz is None else limit_hz
+    ok = (w / (2 * np.pi) < lim) & (np.asarray(worst_rate) >= MIN_ROBUST_DAMPING * w)
     n = int(np.argmin(ok)) if not ok.all() else len(ok)
     return max(n, m, 1)
+
+
+#: Modes within this fraction below the Nyquist frequency are not candidates for control: at
+#: ``f -> f_s / 2`` a sampled mode's two phases per sample (0 and pi) leave no phase to damp it
+#: with, and a model error of a few percent puts it on the other side.
+NYQUIST_MARGIN = 0.10
+
+#: Relative frequency tolerance of a design model beyond its mesh error (stiffness and mass known
+#: to +-10 % each give frequencies within about +-10 %; the issue-16 mismatch is x0.926).
+MODEL_TOLERANCE = 0.10
+
+#: The finer mesh (elements per design element) whose frequencies bound an FE design model's
+#: discretisation error (the built-in cantilever's modes 1-5 converge to 1 % by 8).
+MESH_CHECK_REFINE = 8
+
+#: Late samples the model-robust gains must tolerate, on top of the model band (three would leave
+#: only the modes below f_s / 6 even on an exact model: the half-plane limit of gains.py).
+MODEL_BAND_LATE = 2
+
+
+#: Whether the model-robust gains design on the converged mesh (:func:`converged_fe_model`)
+#: instead of the rig's own mesh. No: the emulator's built-in plant is the rig's own mesh,
+#: undamped, and a converged-mesh design grows on it (cycle radius 1.0004 / 1.0001 / 1.013 at
+#: 5 / 10 / 20 kHz, measured); on the rig's own mesh the design is exact there, and the converged
+#: meshes are check plants instead (docs/RUNTIME_MODES.md).
+CONVERGED_DESIGN_MODEL = False
+
+
+def nyquist_limit(rate: float) -> float:
+    """The highest frequency [Hz] a model-robust design controls: ``rate / 2 * (1 - NYQUIST_MARGIN)``."""
+    return rate / 2 * (1 - NYQUIST_MARGIN)
+
+
+def model_bands(rig: Rig, design: ModalModel) -> list[tuple[float, float]]:
+    """Per design mode, the range ``(lo, hi)`` of true-over-model frequency ratios the design must
+    decay over. An FE design model: from 1 to the ratio of the rig's beam on a finer mesh
+    (``MESH_CHECK_REFINE`` times the rig's, or twice the design's; lumped and consistent mass)
+    to the design mesh, widened
+    by ``MODEL_TOLERANCE`` either way. An identified model: ``1 -+ MODEL_TOLERANCE`` (its
+    frequencies are measured). Reads the rig's beam, never its ``[emulator]`` table."""
+    n = design.n_modes
+    lo, hi = np.ones(n), np.ones(n)
+    if design.source.get("kind") == "fe":
+        from plant_emulator import beam as beammod, modal as modalmod
+
+        fine = max(MESH_CHECK_REFINE, 2 * int(design.source.get("refine", 1)))
+        meshes = [(fine, "lumped"), (fine, "consistent"), (1, rig.beam.mass_matrix)]
+        for refine, mass in meshes:
+            spec = replace(rig.beam.refined(refine), mass_matrix=mass)
+            w = modalmod.analyse(beammod.build(spec), n).omega[:n]
+            r = w / design.omega[:len(w)]
+            lo[:len(r)], hi[:len(r)] = np.minimum(lo[:len(r)], r), np.maximum(hi[:len(r)], r)
+    return [(float(a * (1 - MODEL_TOLERANCE)), float(b * (1 + MODEL_TOLERANCE))) for a, b in zip(lo, hi)]
+
+
+def model_check_plants(rig: Rig, dt: float) -> list[tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """The plants a model-robust design is checked on: the rig's beam on a ``MESH_CHECK_REFINE``
+    times finer mesh, lumped and consistent mass, and on its own mesh (the paper's model, which
+    the emulator runs by default), frequencies scaled by ``1 -+ MODEL_TOLERANCE``,
+    with ``ZETA_CHECK`` modal damping (an undamped uncontrolled mode would sit on the unit circle)."""
+    out = []
+    for refine, mass in ((MESH_CHECK_REFINE, "lumped"), (MESH_CHECK_REFINE, "consistent"), (1, "")):
+        cfg = EmulatorConfig(refine=refine, mass_matrix=mass, damping=(ZETA_CHECK,))
+        t = truthmod.build(rig, cfg)
+        # Modes above CHECK_BAND loop rates left out: their modal gains and per-sample decay
+        # make their spillover negligible next to the aliased modes below (and they cost most).
+        t = _truncated(t, max(1, int(np.sum(t.omega * dt / (2 * np.pi) < CHECK_BAND))))
+        for s in np.linspace(1 - MODEL_TOLERANCE, 1 + MODEL_TOLERANCE, CHECK_SCALINGS):
+            ts = replace(t, omega=t.omega * s)
+            name = f"{refine}x finer {mass}-mass mesh" if refine > 1 else "rig's own mesh"
+            out.append((f"{name} x{s:.3f}", plant_matrices(ts, dt, rig.sensors)))
+    return out
+
+
+#: Frequency scalings of each check plant, evenly over 1 -+ MODEL_TOLERANCE: spillover through a
+#: mis-modelled mode turns its loop phase continuously with the frequency error, so a sparse grid
+#: misses unstable ones; five points (steps of 5 %) keep a design's build to seconds.
+CHECK_SCALINGS = 5
+
+#: Check plants keep their modes below this many loop rates.
+CHECK_BAND = 4.0
+
+#: Modal damping of the check plants: that of a bare steel beam (0.2 %, as MIN_ROBUST_DAMPING).
+#: The stated assumption of the default design: on a plant with less structural damping than this
+#: the spillover through its mis-modelled modes may outweigh their own damping (at 0.1 % the 5 kHz
+#: design would have to drop mode 1's authority to a tenth).
+ZETA_CHECK = 0.002
+
+
+def _why_default(row: dict, rate: float, gains_kind: str) -> str:
+    if row["role"] == "residual":
+        return "outside the observer's modes"
+    if row["above_nyquist"]:
+        return "above the Nyquist frequency: aliased, no sampled feedback controls it"
+    if gains_kind == "discrete":
+        return "fewer than eight samples a period (the discrete gains' rule)"
+    return "not chosen by the gains' rule"
 
 
 def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
@@ -247,14 +347,37 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     vlim = voltage_clamp(beam.voltage_limits, rig.limits.voltage)
     amplifier = _amplifier(rig, rate, beam)  # what its handshake must say (DBC, checks)
     # --- the design model (commissioning, issue 11): one ModalModel type, FE or identified.
-    design = _design_model(rig, model)
+    design = _design_model(rig, model, rate if ob.gains == "robust-model" and CONVERGED_DESIGN_MODEL else None)
     m = design.Bv.shape[1]
     n_all = design.n_modes
     R = rig.control.weighting
     late_max = int(getattr(ob, "late_samples", 3))
     zeta = rig.control.damping
     robust = None
-    if ob.gains == "robust":
+    bands = None
+    why: dict[int, str] = {}
+    if ob.gains == "robust-model":
+        # Every mode below the Nyquist frequency less its margin is a candidate; each gets the
+        # gains that decay it fastest in the worst of its model band and 0..late samples late.
+        late_max = min(late_max, MODEL_BAND_LATE)
+        n_r = max(int(np.sum(design.omega / (2 * np.pi) < nyquist_limit(rate))), ob.control_modes, rig.control.modes, m)
+        n_r = min(n_r, n_all)
+        bands = model_bands(rig, design)
+        robust = gains.band_robust_rows(design.omega[:n_r], R, dt, late_max, bands[:n_r], zeta)
+        n_c = ob.control_modes or rig.control.modes or robust_control_modes(design.omega, robust[2], rate, m,
+                                                                            nyquist_limit(rate))
+        for i in range(n_all):
+            f = design.omega[i] / (2 * np.pi)
+            if f >= nyquist_limit(rate):
+                why[i] = (f"above {1 - NYQUIST_MARGIN:g} x the Nyquist frequency ({nyquist_limit(rate):.0f} Hz): "
+                          "aliased, no sampled feedback controls it")
+            elif robust[2][i] < MIN_ROBUST_DAMPING * design.omega[i]:
+                why[i] = (f"no gain decays it at damping >= {MIN_ROBUST_DAMPING:g} over its model band "
+                          f"x{bands[i][0]:.2f}..x{bands[i][1]:.2f} with 0..{late_max} late samples "
+                          f"(best worst-case rate {robust[2][i]:.3g} /s)")
+            elif i >= n_c:
+                why[i] = "a lower mode cannot be made robust (the time-sharing windows are consecutive modes)"
+    elif ob.gains == "robust":
         # Delay-robust gains for every mode below the Nyquist frequency (and any asked for above).
         n_r = max(int(np.sum(design.omega / (2 * np.pi) < rate / 2)), ob.control_modes, rig.control.modes, m)
         robust = gains.robust_feedback_rows(design.omega[:min(n_r, n_all)], R, dt, late_max, zeta)
@@ -292,13 +415,21 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     design_d = design.with_damping(zeta) if design.source.get("kind") == "fe" else design
     Ap, Bp, Cp = model_matrices(design_d, dt)
 
-    def assemble(n_c: int, lqr: bool = False) -> RuntimeDesign:
+    # The model-robust gains are also checked on the whole loop against the rig's own beam on a
+    # converged mesh (both mass matrices, frequencies scaled by the tolerance): the plants the
+    # model band stands for, computable on a bench (no [emulator] table).
+    checks = model_check_plants(rig, dt) if bands is not None else []
+
+    def assemble(n_c: int, lqr: bool = False, top_authority: float = 1.0) -> RuntimeDesign:
         """Law, windows and interval for the first ``n_c`` modes (``lqr``: the sampled LQR gains
-        even when the robust ones were asked for: the fallback)."""
+        even when the robust ones were asked for: the fallback; ``top_authority``: the highest
+        controlled mode's gains scaled by that)."""
         # The law: the paper's modal LQR (sampled counterpart by default) through B_CC^-1 per window.
         if robust is not None and not lqr:
-            rows = (robust[0][:n_c], robust[1][:n_c])
-        elif ob.gains in ("discrete", "robust"):
+            sc = np.ones(n_c)
+            sc[-1] = top_authority
+            rows = (robust[0][:n_c] * sc, robust[1][:n_c] * sc)
+        elif ob.gains in ("discrete", "robust", "robust-model"):
             rows = gains.discrete_feedback_rows(design.omega[:n_c], R, dt)
         else:
             rows = gains.feedback_rows(design.omega[:n_c], R)
@@ -343,21 +474,21 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
         elif interval_steps:
             best = int(interval_steps)
         else:
-            top = max(1, int(np.ceil(2 * (2 * np.pi / design.omega[0]) / (W * dt))))
-            cands = np.unique(np.round(np.geomspace(1, top, 12)).astype(int))
-            scan = {}
-            for c in cands:
-                c = int(c)
+            def evaluate(c: int) -> tuple[float, float, bool]:
                 ra = closed_loop_radius(Ap, Bp, Cp, probe, c)
                 worst = worst_controlled_rate(Ap, Bp, Cp, probe, design_d.omega, n_c, late_max, c)
-                scan[c] = (ra, worst)
-            # Prefer intervals where no mode of the whole plant grows in any of the timings.
-            held = [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL and v[1] > 0
-                    and all(closed_loop_radius(Ap, Bp, Cp, probe, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1))]
-            ok = held or [c for c, v in scan.items() if v[0] <= 1 + GROWTH_TOL] or list(scan)
-            best = max(ok, key=lambda c: scan[c][1])
-            meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1]}
-                                     for c, v in scan.items()}
+                # No mode of the whole plant grows in any of the timings (evaluated only where the
+                # nominal loop holds), nor on the model-robust check plants.
+                held = ra <= 1 + GROWTH_TOL and worst > 0 and all(
+                    closed_loop_radius(Ap, Bp, Cp, probe, c, late) <= 1 + GROWTH_TOL for late in range(1, late_max + 1)) \
+                    and _check_plants_hold(checks, probe, late_max, c)
+                return ra, worst, held
+
+            best, scan = stability.scan_intervals(
+                W, design.omega[0], dt, evaluate, lambda v: v[1],
+                tiers=(lambda v: v[2], lambda v: v[0] <= 1 + GROWTH_TOL), n=stability.RUNTIME_CANDIDATES)
+            meta["interval_scan"] = {str(c): {"radius": v[0], "worst_controlled_decay_rate": v[1],
+                                              "holds_every_check": v[2]} for c, v in scan}
         meta["interval_steps"] = best
         meta["interval_s"] = best * dt
         return RuntimeDesign(A, B, C, L, K, vlim, best, meta)
@@ -372,15 +503,42 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     truth = truthmod.build(rig) if check_truth and rig.emulator else None
     At, Bt, Ct = plant_matrices(truth, dt, rig.sensors) if truth is not None else (None, None, None)
     auto = robust is not None and not (ob.control_modes or rig.control.modes)
-    def holds(d: RuntimeDesign, n_c: int) -> bool:
-        return _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max) and (
-            truth is None or closed_loop_radius(At, Bt, Ct, d) <= 1 + GROWTH_TOL)
+    model_warning = None
 
+    def failure(d: RuntimeDesign, n_c: int) -> str | None:
+        if not _holds(Ap, Bp, Cp, d, design_d.omega, n_c, late_max):
+            return f"the whole loop on the design model grows or stops decaying with 0..{late_max} late samples or missed cycles"
+        bad = _check_plants_hold(checks, d, late_max, why=True)
+        if bad:
+            return f"the whole loop grows on the {bad}"
+        if truth is not None and closed_loop_radius(At, Bt, Ct, d) > 1 + GROWTH_TOL:
+            return "the whole loop grows on the [emulator] truth model (--check-truth)"
+        return None
+
+    authority = np.ones(n_all)
     while True:
         d = assemble(n_c)
-        if not auto or holds(d, n_c):
+        if not auto:
             break
+        fail = failure(d, n_c)
+        if fail is None:
+            break
+        if bands is not None:
+            # Lower authority on the mode whose model fails the checks before giving it up: its
+            # gains at a half, then a quarter (still decaying in its band: the band loop is
+            # linear in the gains' size only to first order, so the rate is re-checked).
+            for a in TOP_AUTHORITY:
+                d_a = assemble(n_c, top_authority=a)
+                if failure(d_a, n_c) is None:
+                    d, fail, authority[n_c - 1] = d_a, None, a
+                    break
+            if fail is None:
+                break
+        if bands is not None and n_c > max(m, 1):
+            why[n_c - 1] = f"dropped: with it controlled {fail}"
         if n_c <= max(m, 1):
+            if bands is not None:  # said in the report (meta["warnings_model"]) rather than hidden
+                model_warning = f"even with only mode(s) 1..{n_c} controlled {fail}"
             # No robust design passes every check: never worse than before issue 16, the sampled
             # LQR on the modes with eight samples a period (the old default), when its loop on the
             # truth model decays where the robust one's does not.
@@ -402,6 +560,34 @@ def build(rig: Rig, rate: float | None = None, check_truth: bool = False,
     d.meta["model_source"] = design.source  # where the design model came from (FE or an identification)
     d.meta["modes"] = mode_report(Ap, Bp, Cp, d, design_d.omega, design_d.zeta, n_c, n_o, late_max,
                                   None if robust is None else robust[2])
+    for i, row in enumerate(d.meta["modes"]):
+        if i >= n_c:
+            row["why_not_controlled"] = why.get(i, _why_default(row, rate, ob.gains))
+        if bands is not None and i < len(bands):
+            row["model_band"] = [float(bands[i][0]), float(bands[i][1])]
+            if i < n_c:
+                row["authority"] = float(authority[i])
+    if bands is not None:
+        # Spillover into the check plants' modes above the Nyquist frequency (the bound stated
+        # for a plant the design does not know): the smallest ratio of closed- to open-loop decay
+        # rate over those modes and 0..late timings, on the nominal converged meshes.
+        ratios, radii = [], []
+        for name, (Ac_, Bc_, Cc_) in checks:
+            radii.append(closed_loop_radius(Ac_, Bc_, Cc_, d))
+            if name.endswith("x1.000"):
+                mass = "consistent" if "consistent" in name else "lumped" if "lumped" in name else ""
+                refine = 1 if name.startswith("rig's own") else MESH_CHECK_REFINE
+                t = truthmod.build(rig, EmulatorConfig(refine=refine, mass_matrix=mass, damping=(ZETA_CHECK,)))
+                t = _truncated(t, Ac_.shape[0] // 2)
+                ratios.append(spillover_ratio(mode_report(Ac_, Bc_, Cc_, d, t.omega, t.zeta, n_c, n_o, late_max)))
+        ratios = [x for x in ratios if x is not None]
+        d.meta["stability"]["check_plants"] = {
+            "plants": [name for name, _ in checks], "max_radius": float(max(radii)) if radii else None,
+            "stable": bool(radii and max(radii) <= 1 + GROWTH_TOL),
+            "above_nyquist_min_rate_ratio": float(min(ratios)) if ratios else None}
+        d.meta["model_check_failure"] = model_warning
+        d.meta["nyquist_margin"] = NYQUIST_MARGIN
+        d.meta["model_checks"] = [name for name, _ in checks]
     if truth is not None:
         rt = closed_loop_radius(At, Bt, Ct, d)
         d.meta["stability"]["truth"] = {"radius": rt, "stable": bool(rt <= 1 + GROWTH_TOL), "modes": truth.n_modes}
@@ -435,6 +621,27 @@ def worst_controlled_rate(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: 
     rates = [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, late=k)[:n_c] for k in range(late_max + 1)]
     rates += [mode_decay_rates(Ap, Bp, Cp, d, omega, interval_steps, cadence=c)[:n_c] for c in MISSED_CADENCES]
     return float(min(r.min() for r in rates))
+
+
+#: Gain scalings tried, in order, on the highest controlled mode of a model-robust design whose
+#: whole loop fails a check, before that mode is left observed only.
+TOP_AUTHORITY = (0.5, 0.25, 0.1)
+
+#: Late samples under which the model-robust check plants must not grow (the delay itself is
+#: checked on the design model up to late_samples; model error and one late sample together).
+CHECK_LATE = 1
+
+
+def _check_plants_hold(checks, d: RuntimeDesign, late_max: int, interval_steps: int | None = None,
+                       why: bool = False):
+    """Whether no mode grows on any of the model-robust check plants (``(name, (A, B, C))``, from
+    :func:`model_check_plants`) on time and up to ``CHECK_LATE`` samples late; with ``why`` the
+    first failing plant's description (None when all hold)."""
+    for name, (Ac, Bc, Cc) in checks:
+        for late in range(min(late_max, CHECK_LATE) + 1):
+            if closed_loop_radius(Ac, Bc, Cc, d, interval_steps, late) > 1 + GROWTH_TOL:
+                return (name + (" with a late setpoint" if late else "")) if why else False
+    return None if why else True
 
 
 def _holds(Ap, Bp, Cp, d: RuntimeDesign, omega: np.ndarray, n_c: int, late_max: int) -> bool:
@@ -521,10 +728,47 @@ def _amplifier(rig, rate: float, beam=None) -> dict | None:
         return None
 
 
-def _design_model(rig: Rig, model: ModalModel | None) -> ModalModel:
-    """``model`` checked against the rig's actuators and sensors, or the rig's FE model."""
+def converged_fe_model(rig: Rig, rate: float) -> ModalModel:
+    """The rig's FE model on a ``MESH_CHECK_REFINE`` times finer mesh (its own mass matrix),
+    truncated to as many modes as the rig's own mesh has, or to those below the loop rate
+    ``rate`` [Hz] when there are more: the design model of the model-robust gains. A mode
+    between the Nyquist frequency and the loop rate aliases onto the controlled band; left out
+    of the observer, it feeds the estimates of the modes it aliases onto (at 20 kHz the
+    cantilever's 11 kHz mode 7 grows on the lumped-mesh check plants). Why: the paper's 3-element lumped mesh is 15 % low on the cantilever's mode 1, 34 % on
+    mode 2, 46 % on mode 3; an observer on those frequencies feeds a plant's true mode 2 into its
+    mode-1 estimate, and the loop grows on a converged-mesh plant even with mode 1 alone
+    controlled (docs/RUNTIME_MODES.md). Up to 10 kHz the same observer size as the rig's mesh."""
+    t = truthmod.build(rig, EmulatorConfig(refine=MESH_CHECK_REFINE))
+    n = max(fe_model(rig).n_modes, int(np.sum(t.omega / (2 * np.pi) < rate)))
+    from .modal_model import from_truth
+
+    return from_truth(t, rig, {"kind": "fe", "rig": rig.name, "rig_source": str(rig.source),
+                               "refine": MESH_CHECK_REFINE}).truncated(n)
+
+
+def default_model(rig: Rig, rate: float | None = None) -> ModalModel:
+    """The design model :func:`build` uses without ``model``: the converged-mesh FE model
+    (:func:`converged_fe_model`) with the default "robust-model" gains, else the rig's own FE model."""
+    rate = float(rate or rig.control.rate)
+    return _design_model(rig, None, rate if rig.observer_config.gains == "robust-model" and CONVERGED_DESIGN_MODEL else None)
+
+
+def design_truth(rig: Rig, d: RuntimeDesign):
+    """The design's own FE model as a truth model (:class:`plant_emulator.truth.TruthModel`, the
+    emulator's stepper can run it): the mesh it was designed on (``meta["model_source"]``),
+    truncated to its observer's modes. For tests and checks of the loop on its exact model."""
+    src = d.meta.get("model_source", {})
+    if src.get("kind") != "fe":
+        raise ValueError("the design's model is not an FE model")
+    t = truthmod.build(rig, EmulatorConfig(refine=int(src.get("refine", 1))))
+    return _truncated(t, d.n_states // 2) if src.get("refine", 1) != 1 else t
+
+
+def _design_model(rig: Rig, model: ModalModel | None, converged_rate: float | None = None) -> ModalModel:
+    """``model`` checked against the rig's actuators and sensors, or the rig's FE model (on the
+    converged mesh of :func:`converged_fe_model` at that loop rate when ``converged_rate``)."""
     if model is None:
-        return fe_model(rig)
+        return converged_fe_model(rig, converged_rate) if converged_rate else fe_model(rig)
     m, p = len(rig.beam.actuators), len(rig.sensors)
     if model.Bv.shape[1] != m or model.C.shape[0] != p:
         raise laws.DesignError(f"the model has {model.Bv.shape[1]} actuator(s) and {model.C.shape[0]} sensor(s), "

@@ -181,17 +181,22 @@ def test_robustness_reads_back_the_design_model(fe_design):
 
 def test_robustness_ranges(fe_design):
     """Nominal plant stable and decaying (its decay rate is the design's controlled-mode rate);
-    reversing an actuator's sign destabilises the loop; the ranges bracket 1 and are not all of the
-    grid (a 20 % stiffer beam breaks this design)."""
+    reversing an actuator's sign destabilises the loop; the ranges bracket 1. (Before issue 16 a
+    20 % stiffer beam broke the design; the model-robust default holds over the whole grid,
+    x0.8..x1.2 in frequency and x0.25..x3 in gain, so that assertion went.)"""
     from controller import robustness
 
     rob = fe_design.meta["robustness"]
     assert rob["freq_range"][0] <= 1.0 <= rob["freq_range"][1]
     assert rob["gain_range"][0] <= 1.0 <= rob["gain_range"][1]
     assert not rob["negative_gain_stable"]
-    assert rob["freq_range"][1] < 1.2
     st = fe_design.meta["stability"]["design"]
-    assert rob["nominal_decay_rate"] == pytest.approx(st["controlled_decay_rate"], rel=0.1)  # floor 0.001 adds a little
+    # The grid's damping floor adds to each mode's rate at most about its own zeta w: bracket the
+    # nominal rate by the design's and the design's plus the floor's share on its fastest
+    # controlled mode (10 % slack for the coupling through the observer).
+    w_top = 2 * np.pi * fe_design.meta["frequencies_hz"][fe_design.meta["control_modes"] - 1]
+    assert st["controlled_decay_rate"] * 0.9 <= rob["nominal_decay_rate"] <= (
+        st["controlled_decay_rate"] + 1.1 * robustness.ZETA_FLOOR * w_top)
     gi, fi = rob["gain_scales"].index(-1.0), rob["freq_scales"].index(1.0)
     assert not rob["stable"][gi][fi]
     lines = robustness.describe(rob)
@@ -207,8 +212,14 @@ def test_control_check_against_a_measured_model(fe_design, truth):
     plant = robustness.design_plant(fe_design)
     rob = fe_design.meta["robustness"]
     assert robustness.check_against(rob, fe_design.meta, plant, fe) is None
+    # The model-robust default (issue 16) controls at 5 kHz only the modes it can make robust to
+    # the FE model's error; the mismatched truth's mode 1 (x1.09) lies inside its stable range.
+    # A plant 25 % stiffer everywhere does not.
+    ctl = fe_design.meta["control_modes"]
     why = robustness.check_against(rob, fe_design.meta, plant, truth)
-    assert why and "mode 2" in why and "x1.41" in why
+    assert why is None or ("mode 2" in why and "x1.41" in why and ctl >= 2), why
+    far = robustness.check_against(rob, fe_design.meta, plant, fe.scaled(freq=1.25))
+    assert far and "mode 1" in far and "x1.250" in far
     flipped = fe.scaled(gain=-1.0)
     assert "gain is x-1.00" in robustness.check_against(rob, fe_design.meta, plant, flipped)
 

@@ -137,7 +137,9 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     d = rd.build(rig, 5000)
     st = d.meta["stability"]["design"]
     assert st["stable"] and st["robust_to_late_setpoints"]
-    assert st["controlled_radius"] < 0.99
+    # The controlled modes decay at 15 /s or more (before issue 16: 45 /s with the sampled LQR on
+    # two modes; the model-robust default keeps mode 1 at a quarter authority at 5 kHz, 20 /s).
+    assert st["controlled_decay_rate"] > 15.0
     # Controlling the third mode too (978 Hz, five samples a period at 5 kHz) with a weighting this
     # small asks, with the sampled LQR's gains, for gains the sampled loop cannot hold: the check
     # refuses it. (Delay-robust gains for two late samples pick smaller ones that it holds: issue 16.)
