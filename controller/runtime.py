@@ -9,7 +9,10 @@ for logging: rows go into a preallocated ring that another thread sends to rerun
 The law is pluggable: any object with ``law(k, x) -> voltages`` (the voltages [V] to hold from
 sample ``k`` on, given the observer's prediction ``x`` for that instant) and a ``window``
 attribute; :class:`FeedbackLaw` is the design's time-shared MIMSC law. ``piezohil sweep`` passes
-an excitation law instead and keeps every guard.
+an excitation law instead and keeps every guard. With the design's own law the update (observer,
+law, clamp) runs in the compiled core (:mod:`controller.core`, ``Options.core``) when the install
+built it, in numpy otherwise; both give the same voltages (tests/test_core.py) and pass through
+the same guards; ``summary()["core"]`` says which ran.
 
 Safety: every command passes :func:`clamp` against the effective limit (the smaller of the
 design's clamp and the amplifier's handshake limit). The loop stops itself (see
@@ -34,6 +37,7 @@ from firmware_protocol.payload import float32
 from plant_emulator.realtime import (FAULTS, MAX_SLEEP, ExitReason, Histogram, MonotonicClock, Periodic,
                                  Rate, frozen_gc)
 
+from . import core as _corelib
 from .design_file import RuntimeDesign
 from .supervision import Supervisor
 
@@ -70,6 +74,10 @@ class Options:
     #: window and limit derived from the design (controller.supervision).
     saturation_time: float = 0.1
     supervise: bool = True  # False: only link loss and the amplifier's state (for tests of the guards' absence)
+    #: Which core runs observer + law + clamp for the design's own law: "auto" (the compiled one
+    #: when the install built it), "c" (refused with ControlError when it is not built) or "python"
+    #: (numpy). A custom law (a sweep's) always runs in Python.
+    core: str = "auto"
 
     def __post_init__(self):
         self.spin = min(max(float(self.spin), 0.0), 1e-3) if self.spin == self.spin else 60e-6
@@ -77,6 +85,29 @@ class Options:
         self.loss_periods = max(0, int(self.loss_periods))
         if not self.duration > 0:
             self.duration = 0.0
+        if self.core not in CORES:
+            raise ValueError(f"core must be one of {', '.join(CORES)}, got {self.core!r}")
+
+
+#: The choices of :attr:`Options.core`.
+CORES = ("auto", "c", "python")
+
+
+def pick_core(choice: str, law_is_the_designs: bool) -> tuple[bool, str]:
+    """Whether the compiled core runs the update, and what to report: ``"c"``, ``"python"`` or
+    ``"python (why)"``. ``choice`` "c" when the core is not built raises :class:`ControlError`
+    naming why (the import error)."""
+    if choice == "python":
+        return False, "python"
+    if choice == "c" and _corelib.BACKEND != "c":
+        why = _corelib.BACKEND.removeprefix("python (").removesuffix(")")
+        raise ControlError(f"core 'c' asked for, but {why}: reinstall with a C compiler (`pip install .`, or "
+                           "`python3 setup.py build_ext --inplace` in a source tree), or use core 'python'")
+    if not law_is_the_designs:
+        return False, "python (a custom law runs in Python)"
+    if _corelib.BACKEND != "c":
+        return False, _corelib.BACKEND
+    return True, "c"
 
 
 @dataclass
@@ -224,6 +255,17 @@ class Controller:
         self._ys = slice(S, S + p)
         self._vs = slice(S + p, S + p + m)
         self._S = S
+        # The compiled core (controller/_core.c) runs observer, law and clamp in one call when the
+        # law is the design's own; it then owns the state: _z is its z, x a view of its x.
+        own = type(self.law) is FeedbackLaw and self.law.d is d
+        use_c, self.core = pick_core(self.o.core, own)
+        self._core: _corelib.UpdateCore | None = None
+        self._over = False  # the core's clamp verdict for its last step
+        if use_c:
+            self._core = _corelib.UpdateCore(d, use_c=True)
+            self._core.limit[:] = self._limit
+            self._z = self._core.z
+            self.x = self._xv = self._core.x
 
     def _clock(self):
         if self.clock is None:
@@ -288,7 +330,13 @@ class Controller:
         if problems:
             self.reason = ExitReason.HANDSHAKE
             raise ControlError("amplifier does not match the rig: " + "; ".join(problems))
-        self._limit[:] = effective_clamp(self.d, hs)
+        self._set_limit(effective_clamp(self.d, hs))
+
+    def _set_limit(self, limit: list[float]) -> None:
+        """The effective clamp [V], for the Python clamp and the compiled core alike."""
+        self._limit[:] = limit
+        if self._core is not None:
+            self._core.limit[:] = limit
 
     def arm(self, timeout: float = 1.0) -> None:
         """ARM the amplifier in its current session (as its newest STATUS_AMP reports it: every
@@ -374,7 +422,7 @@ class Controller:
                 self._event = (ExitReason.HANDSHAKE_CHANGED,
                                "a new handshake mid-run does not match the design: " + "; ".join(problems))
             else:
-                self._limit[:] = effective_clamp(self.d, m)
+                self._set_limit(effective_clamp(self.d, m))
         return None
 
     def _amplifier_left(self, state: State) -> None:
@@ -410,6 +458,17 @@ class Controller:
                 self.x = x
                 self._z[: self._S] = x
         self.k_last = k
+        c = self._core
+        if c is not None:  # the compiled core: observer, the law of step k + 1's window, clamp
+            w = d.window_at(k + 1)
+            self._over = c.step(sample.readings, self.v_held, w)
+            if self.x is not self._xv:  # rebound (by the gap's prediction, or a caller's initial state)
+                self.x = self._xv
+            st.samples += 1
+            if not self.o.control:
+                return self._zero
+            self.law.window = self.window = w
+            return c.v_raw.copy()  # a copy, as the numpy path returns a new array (callers may keep it)
         z = self._z
         z[self._ys] = sample.readings
         z[self._vs] = self.v_held
@@ -510,6 +569,10 @@ class Controller:
         end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
         limit, pending, periodic = self._limit, self._pending, self.periodic
         loss_periods, status = sup.t.loss_periods, sup.status
+        core = self._core  # its clamp serves when update() is the runtime's own (a sweep's adds its plan)
+        fast = core is not None and o.control and type(self).update is Controller.update
+        if core is not None:
+            core.limit[:] = limit
         since_sample = 0
         while True:
             if stop():
@@ -562,7 +625,10 @@ class Controller:
             else:
                 since_sample = 0
                 # supervise, then write
-                vc, over = clamp(v, limit)
+                if fast:  # the core clamped it in the same call, against the same limit
+                    vc, over = core.v_out.tolist(), self._over
+                else:
+                    vc, over = clamp(v, limit)
                 peak = 0.0
                 for a, b in zip(v, vc):
                     a, b = abs(a), abs(b)
@@ -639,6 +705,7 @@ class Controller:
             "max_sent_v": st.max_sent_v,
             "clamp_v": self.d.clamp.tolist(),
             "effective_clamp_v": list(self._limit),
+            "core": self.core,
             "supervision": self.supervisor.describe() if self.supervisor is not None else None,
             "faults": st.faults,
             "link_counters": self.link.counters.as_dict() if hasattr(self.link.counters, "as_dict") else {},

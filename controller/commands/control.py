@@ -38,6 +38,9 @@ def register(sub) -> None:
     p.add_argument("--cpu", type=argtypes.count(0, 4095), default=None, help="pin the loop to this CPU")
     p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=60.0, metavar="US",
                    help="spin this long before each deadline instead of sleeping (default 60)")
+    p.add_argument("--core", choices=("auto", "c", "python"), default="auto",
+                   help="where observer, law and clamp run: the compiled core (c), numpy (python), or auto "
+                        "(c when the install built it); the summary's `core` says which ran")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--faults", metavar="SPEC", default=None,
                    help="inject faults into what this side sends, e.g. loss=0.01,flip=1e-4,die=5 "
@@ -117,6 +120,10 @@ def run(args) -> int:
         raise UsageError(f"refusing to arm: {problem}; change R, the modes or the rate, or pass --force")
     if args.duration <= 0:
         raise UsageError("--duration must be positive")
+    try:  # before anything is opened: --core c on an install without the compiled core
+        runtime.pick_core(args.core, True)
+    except runtime.ControlError as exc:
+        raise UsageError(f"--core c: {exc}") from None
     url = args.link
     if url == "auto":
         from firmware_protocol.links.url import vcan0_up
@@ -145,7 +152,7 @@ def run(args) -> int:
 
         granted = realtime(50 if args.realtime else None, args.cpu, lock=args.realtime)
     ctl = runtime.Controller(d, link, log, runtime.Options(duration=args.duration, control=not args.no_control,
-                                                           spin=max(0.0, args.spin_us) * 1e-6))
+                                                           spin=max(0.0, args.spin_us) * 1e-6, core=args.core))
     stopping: list[int] = []
     old = {s: signal.signal(s, lambda n, f: stopping.append(n))
            for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
@@ -172,7 +179,7 @@ def run(args) -> int:
             on_start = lambda: ctl.command(CommandCode.IMPULSE, node=ex.node, amplitude=args.impulse,  # noqa: E731
                                            duration=ex.duration)
         if log is not None:
-            log.event(f"arm; control {'off (--no-control)' if args.no_control else 'on'}")
+            log.event(f"arm; control {'off (--no-control)' if args.no_control else 'on'}; core {ctl.core}")
         ctl.run(stop=lambda: bool(stopping), on_start=on_start)
         if log is not None:
             log.event(f"disarm: {ctl.reason}", "ERROR" if ctl.summary()["fault"] else "INFO")
@@ -197,7 +204,8 @@ def run(args) -> int:
         print(f"control: {out['reason']} after {out['cycles']} cycles ({out['missed_cycles']} missed, "
               f"{out['stale_cycles']} without a new sample); lateness p50/p99/max {lat['p50']}/{lat['p99']}/{lat['max']} us; "
               f"compute p50/p99 {comp['p50']}/{comp['p99']} us; busy p50 {out['busy_us']['p50']} us; "
-              f"clamped {out['clamped_samples']}; max sent {out['max_sent_v']:.1f} V of {max(out['clamp_v']):.0f} V")
+              f"clamped {out['clamped_samples']}; max sent {out['max_sent_v']:.1f} V of {max(out['clamp_v']):.0f} V; "
+              f"core {out['core']}")
     if logged and logged.get("error"):  # e.g. a full disk: the run was unaffected, the recording is not whole
         print(f"piezohil control: warning: the recording failed: {logged['error']}", file=sys.stderr)
     if out["fault"]:
