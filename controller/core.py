@@ -28,7 +28,8 @@ class UpdateCore:
         AL = d.A @ d.L
         self.M = np.ascontiguousarray(np.hstack([d.A - AL @ d.C, AL, d.B]), dtype=float)
         self.K = [np.ascontiguousarray(k, dtype=float) for k in d.K]
-        self.limit = np.ascontiguousarray(d.clamp, dtype=float)
+        # A copy: the runtime lowers it to the amplifier's limit, which must not change the design.
+        self.limit = np.array(d.clamp, dtype=float)
         self.z = np.zeros(S + p + m)
         self.v_raw = np.zeros(m)
         self.v_out = np.zeros(m)

@@ -28,6 +28,18 @@ def cli():
     return run_cli
 
 
+@pytest.fixture(params=["c", "python"])
+def loop_core(request):
+    """The runtime's update core (``control --core``), for the safety tests that must hold for
+    both: the compiled one (skipped, with the reason, where the install did not build it) and numpy."""
+    if request.param == "c":
+        from controller import core
+
+        if core.BACKEND != "c":
+            pytest.skip(core.BACKEND)
+    return request.param
+
+
 @pytest.fixture
 def netns():
     """A fresh private network namespace whose only interface is lo, multicast on and 224.0.0.0/4

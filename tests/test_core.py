@@ -151,6 +151,7 @@ def test_controller_update_is_the_same_in_both_cores(design):
         c.v_held, py.v_held = out_c, out_p
     assert c.stats.sample_gaps == py.stats.sample_gaps > n_gap and c.stats.samples == py.stats.samples
     assert n_over > 50  # the lowered clamp acted
+    assert float(design.clamp[0]) == lim0  # the core's limit is its own: the design's clamp is untouched
 
 
 class _ScriptedLink:

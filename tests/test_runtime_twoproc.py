@@ -179,7 +179,7 @@ loss_periods = 1000
 """
 
 
-def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
+def test_clamp_holds_with_an_aggressive_weighting(tmp_path, loop_core):
     """R = 1e-4 asks for hundreds of volts after the impulse; the rig caps the amplifier at 20 V.
     Neither the controller's sent voltages nor the emulator's applied ones ever exceed 20 V."""
     rig = tmp_path / "aggressive.toml"
@@ -187,12 +187,13 @@ def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
     emu, ready = start_emulator(str(rig))
     try:
         proc = subprocess.run([sys.executable, "-m", "controller.cli", "control", str(rig), "--link", ready["peer_url"],
-                               "--duration", "0.6", "--impulse", "0.1", "--json", "--force"],
+                               "--duration", "0.6", "--impulse", "0.1", "--json", "--force", "--core", loop_core],
                               capture_output=True, text=True, timeout=60, cwd=ROOT, env=ENV)
     finally:
         es = stop_emulator(emu)
     assert proc.returncode in (0, 3), proc.stderr
     s = json.loads(proc.stdout)
+    assert s["core"] == loop_core
     # A loop this aggressive may saturate long enough for the saturation guard to stop it (exit 3).
     assert s["reason"] in ("duration", "saturated"), s
     assert s["clamped_samples"] > 0, s
@@ -202,12 +203,12 @@ def test_clamp_holds_with_an_aggressive_weighting(tmp_path):
     assert es["setpoints_rejected"]["beyond_limit"] == 0
 
 
-def test_silent_link_ends_in_link_loss():
+def test_silent_link_ends_in_link_loss(loop_core):
     """The emulator frozen (SIGSTOP) sends nothing: after [link] loss_periods = 1000 periods (0.2 s)
     without a sample the controller stops with reason link_loss, exit code 3, 0 V sent."""
     emu, ready = start_emulator("steel-cantilever")
     ctl = subprocess.Popen([sys.executable, "-m", "controller.cli", "control", "steel-cantilever", "--link",
-                            ready["peer_url"], "--duration", "30", "--json"], stdout=subprocess.PIPE,
+                            ready["peer_url"], "--duration", "30", "--json", "--core", loop_core], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env=ENV)
     try:
         time.sleep(2.0)
@@ -221,7 +222,7 @@ def test_silent_link_ends_in_link_loss():
         stop_emulator(emu)
     assert ctl.returncode == 3, err
     s = json.loads(out)
-    assert s["reason"] == "link_loss" and s["fault"] and s["stale_cycles"] >= 1000
+    assert s["reason"] == "link_loss" and s["fault"] and s["stale_cycles"] >= 1000 and s["core"] == loop_core
 
 
 def test_mismatched_amplifier_is_refused(tmp_path):
@@ -241,7 +242,7 @@ def test_mismatched_amplifier_is_refused(tmp_path):
     assert es["commands"].get("ARM", 0) == 0 and es["max_abs_voltage_v"] == 0.0
 
 
-def test_a_loop_that_only_saturates_is_stopped():
+def test_a_loop_that_only_saturates_is_stopped(loop_core):
     """A law scaled up a million times clamps every command; after 0.1 s of nothing but clamped
     commands the controller stops on its own (reason "saturated", a fault) and leaves 0 V."""
     import dataclasses
@@ -256,7 +257,7 @@ def test_a_loop_that_only_saturates_is_stopped():
     emu, ready = start_emulator("steel-cantilever")
     try:
         link = open_link(ready["peer_url"], role="controller")
-        ctl = runtime.Controller(wild, link, options=runtime.Options(duration=10.0))
+        ctl = runtime.Controller(wild, link, options=runtime.Options(duration=10.0, core=loop_core))
         ctl.connect()
         t0 = time.monotonic()
         reason = ctl.run(on_start=lambda: ctl.command(CommandCode.IMPULSE, node=4, amplitude=0.1, duration=1e-3))
@@ -267,7 +268,7 @@ def test_a_loop_that_only_saturates_is_stopped():
     s = ctl.summary()
     # The clamped-command guard, or the ADC guard when the sensors reach full scale first: both
     # are supervision stops of a loop that only saturates (issue 10 added the second).
-    assert reason in ("saturated", "adc_saturated") and s["fault"], s
+    assert reason in ("saturated", "adc_saturated") and s["fault"] and s["core"] == loop_core, s
     assert took < 5.0
     assert s["max_sent_v"] <= d.clamp[0] and es["max_abs_voltage_v"] <= d.clamp[0]
     assert es["state"] == "IDLE"

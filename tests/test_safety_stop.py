@@ -111,17 +111,17 @@ def finish_controller(ctl: subprocess.Popen, code: int) -> dict:
 
 
 @pytest.mark.parametrize("how", ["duration", "sigint", "sigterm"])
-def test_controller_stops_drive_0v_and_disarm(rig_and_design, how, record_property):
+def test_controller_stops_drive_0v_and_disarm(rig_and_design, how, loop_core, record_property):
     rig, design, _ = rig_and_design
     emu = Emulator(rig)
     try:
         if how == "duration":
-            ctl = controller_proc(design, emu.peer, "--duration", "1.5")
+            ctl = controller_proc(design, emu.peer, "--duration", "1.5", "--core", loop_core)
             out = finish_controller(ctl, 0)
             assert out["reason"] == "duration"
             t_stop = out["ended_monotonic_s"]  # after 0 V + DISARM went out
         else:
-            ctl = controller_proc(design, emu.peer)
+            ctl = controller_proc(design, emu.peer, "--core", loop_core)
             wait_energised(emu, ctl)
             t_stop = time.monotonic()
             ctl.send_signal(signal.SIGINT if how == "sigint" else signal.SIGTERM)
@@ -130,21 +130,23 @@ def test_controller_stops_drive_0v_and_disarm(rig_and_design, how, record_proper
         time.sleep(0.1)
     finally:
         summary = emu.finish()
+    assert out["core"] == loop_core
     dt, ev = time_to_zero(summary, t_stop)
-    record(how, dt, record_property)
+    record(f"{how} (core {loop_core})", dt, record_property)
     assert dt <= STOP_BOUND and ev["state"] == "IDLE"  # DISARM arrived: not a watchdog fault
     assert summary["watchdog_trips"] == 0
     assert out["max_sent_v"] <= out["clamp_v"][0] and summary["max_abs_voltage_v"] <= summary["clamp_v"][0]
 
 
-def test_exception_in_the_law_drives_0v_and_disarms(rig_and_design, record_property):
+def test_exception_in_the_law_drives_0v_and_disarms(rig_and_design, loop_core, record_property):
     """The controller in this process; its law raises after 2000 updates."""
     rig, _, design = rig_and_design
     emu = Emulator(rig)
     t_raise = []
     try:
         link = open_link(emu.peer, role="controller")
-        ctl = runtime.Controller(design, link, None, runtime.Options(duration=10.0))
+        ctl = runtime.Controller(design, link, None, runtime.Options(duration=10.0, core=loop_core))
+        assert ctl.core == loop_core
         update, calls = ctl.update, [0]
 
         def failing_update(sample):
@@ -164,27 +166,28 @@ def test_exception_in_the_law_drives_0v_and_disarms(rig_and_design, record_prope
         summary = emu.finish()
     assert reason == "law_error" and "injected failure" in ctl.stats.faults[0]
     dt, ev = time_to_zero(summary, t_raise[0])
-    record("exception in the law", dt, record_property)
+    record(f"exception in the law (core {loop_core})", dt, record_property)
     assert dt <= STOP_BOUND and ev["state"] == "IDLE"
 
 
 @pytest.mark.parametrize("mode", ["silent", "close"])
-def test_link_death_ends_in_0v_by_the_watchdog(rig_and_design, mode, record_property):
+def test_link_death_ends_in_0v_by_the_watchdog(rig_and_design, mode, loop_core, record_property):
     """The controller's link dies 1 s in (fault wrapper: silent = a cut cable, close = the port
     vanishes). The controller's 0 V + DISARM cannot get through, so the amplifier's watchdog acts
     from its last setpoint: 0 V and FAULT about WATCHDOG after the death."""
     rig, design, _ = rig_and_design
     emu = Emulator(rig)
     try:
-        ctl = controller_proc(design, emu.peer, "--faults", f"die=1.0,die_mode={mode}")
+        ctl = controller_proc(design, emu.peer, "--faults", f"die=1.0,die_mode={mode}", "--core", loop_core)
         out = finish_controller(ctl, 3)
+        assert out["core"] == loop_core
         assert out["reason"] == ("link_loss" if mode == "silent" else "link_closed")
         t_death = out["faults_injected"]["died_monotonic_s"]
         time.sleep(WATCHDOG + 0.2)
     finally:
         summary = emu.finish()
     dt, ev = time_to_zero(summary, t_death)
-    record(f"link dies ({mode})", dt, record_property)
+    record(f"link dies ({mode}, core {loop_core})", dt, record_property)
     assert WATCHDOG - 0.05 <= dt <= WATCHDOG + 0.1 and ev["state"] == "FAULT"
     assert summary["watchdog_trips"] == 1
 

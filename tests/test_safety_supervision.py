@@ -52,9 +52,10 @@ def design(tmp_path_factory):
     return str(rig), str(rd.build(rigmod.load(rig)).save(d / "design.npz"))
 
 
-def run_pair(rig: str, design: str, emu_args=(), ctl_args=(), duration: float = 3.0):
-    """Emulator (pty, --trace) and ``control`` to the end; (controller summary, stderr, exit code,
-    emulator summary)."""
+def run_pair(rig: str, design: str, emu_args=(), ctl_args=(), duration: float = 3.0, core: str | None = None):
+    """Emulator (pty, --trace) and ``control`` (``--core core`` if given) to the end; (controller
+    summary, stderr, exit code, emulator summary)."""
+    ctl_args = [*ctl_args, "--core", core] if core else list(ctl_args)
     emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", rig, "--link", "pty", "--no-schedule",
                             "--trace", *emu_args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            env=ENV, cwd=ROOT)
@@ -71,7 +72,9 @@ def run_pair(rig: str, design: str, emu_args=(), ctl_args=(), duration: float = 
         out, err = emu.communicate(timeout=20)
     assert emu.returncode == 0 and "Traceback" not in err, err
     assert "Traceback" not in ctl.stderr, ctl.stderr
-    return json.loads(ctl.stdout), ctl.stderr, ctl.returncode, json.loads(out.strip().splitlines()[-1])
+    s = json.loads(ctl.stdout)
+    assert core is None or s["core"] == core, s["core"]  # the core asked for is the one that ran
+    return s, ctl.stderr, ctl.returncode, json.loads(out.strip().splitlines()[-1])
 
 
 def measure(es: dict) -> dict:
@@ -101,15 +104,15 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_a_diverging_loop_is_stopped(design, case, tmp_path):
+def test_a_diverging_loop_is_stopped(design, case, loop_core, tmp_path):
     rig, npz = design
     extra_rig, emu_args = CASES[case]
     if extra_rig:
         rig = tmp_path / "truth.toml"
         rig.write_text(BASE + extra_rig)
-    s, err, code, es = run_pair(str(rig), npz, emu_args)
+    s, err, code, es = run_pair(str(rig), npz, emu_args, core=loop_core)
     m = measure(es)
-    print(f"\nSUPERVISION {case}: exit {code}, reason {s['reason']}, peak applied {m['peak_v']:.0f} V, "
+    print(f"\nSUPERVISION {case} (core {loop_core}): exit {code}, reason {s['reason']}, peak applied {m['peak_v']:.0f} V, "
           f"at the clamp {m['clamped_s'] * 1e3:.1f} ms, above 1/4 clamp {m['large_s'] * 1e3:.1f} ms, "
           f"first large -> 0 V {m['large_to_0v_s']}, first clamp -> 0 V {m['clamp_to_0v_s']}; "
           f"missed {s['missed_fraction']:.0%}; {s['faults']}")
@@ -148,7 +151,7 @@ def _emulator_limited_to(limit_v: float, tmp_path):
     return emu, json.loads(emu.stdout.readline())["peer_url"]
 
 
-def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_path):
+def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, loop_core, tmp_path):
     """An amplifier whose limit is half an LSB of its 5250 V full scale below the design's 4200 V
     clamp (the lowest limit protocol v2's acceptance rule takes) and a wild law with the
     clamped-command guard off: every setpoint at most the amplifier's limit, none rejected beyond
@@ -166,7 +169,8 @@ def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_p
     emu, peer = _emulator_limited_to(limit, tmp_path)
     try:
         link = open_link(peer, role="controller")
-        ctl = runtime.Controller(wild, link, options=runtime.Options(duration=0.3, saturation_time=0, supervise=False))
+        ctl = runtime.Controller(wild, link, options=runtime.Options(duration=0.3, saturation_time=0, supervise=False,
+                                                                     core=loop_core))
         ctl.connect()
         reason = ctl.run(on_start=lambda: ctl.command(CommandCode.IMPULSE, node=4, amplitude=0.1, duration=1e-3))
         link.close()
@@ -175,6 +179,7 @@ def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_p
         out, _ = emu.communicate(timeout=20)
     es = json.loads(out.strip().splitlines()[-1])
     s = ctl.summary()
+    assert s["core"] == loop_core
     # (a stall of this loaded VM longer than the 0.2 s watchdog may end it early: the limit is the claim)
     assert reason in ("duration", "amplifier_fault", "link_loss") and s["clamped_samples"] > 0, s
     assert s["effective_clamp_v"][0] == pytest.approx(limit, abs=1e-3) and s["max_sent_v"] <= limit + 1e-9
@@ -193,6 +198,37 @@ def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, tmp_p
         out, _ = emu.communicate(timeout=20)
     es = json.loads(out.strip().splitlines()[-1])
     assert es["max_abs_voltage_v"] == 0.0 and es["state"] == "IDLE"
+
+
+def test_nan_commands_are_sent_as_0v(design, loop_core, tmp_path):
+    """A law that yields NaN (gains of NaN: what an overflow in a design would leave) after an
+    impulse: every command goes out as 0 V (none reaches the amplifier as NaN, none is rejected),
+    each counts as clamped, and the clamped-command guard stops the run (saturated, a fault)."""
+    import dataclasses
+
+    from controller import runtime
+    from firmware_protocol.links import open_link
+    from firmware_protocol.messages import CommandCode
+
+    d = runtime.RuntimeDesign.load(design[1])
+    nan = dataclasses.replace(d, K=d.K * np.nan)
+    emu, peer = _emulator_limited_to(float(d.clamp[0]), tmp_path)
+    try:
+        link = open_link(peer, role="controller")
+        ctl = runtime.Controller(nan, link, options=runtime.Options(duration=3.0, core=loop_core))
+        ctl.connect()
+        reason = ctl.run(on_start=lambda: ctl.command(CommandCode.IMPULSE, node=4, amplitude=0.1, duration=1e-3))
+        link.close()
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        out, _ = emu.communicate(timeout=20)
+    es, s = json.loads(out.strip().splitlines()[-1]), ctl.summary()
+    assert s["core"] == loop_core
+    # every command clamped; the one that trips the guard is not sent
+    assert reason == "saturated" and s["fault"] and s["clamped_samples"] == s["setpoints"] + 1 > 1, s
+    assert s["max_sent_v"] == 0.0 and s["max_command_v"] == 0.0  # abs(NaN) never counts as a peak
+    assert es["max_abs_voltage_v"] == 0.0 and es["setpoints_rejected"]["not_finite"] == 0
+    assert es["state"] == "IDLE"
 
 
 def test_sighup_stops_like_sigterm(design):
