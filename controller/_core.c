@@ -2,10 +2,12 @@
  * the active window, clamp. Python keeps the loop, the design, supervision and logging; this is
  * the arithmetic of controller.core.PythonCore, which the tests hold it to.
  *
- *   step(M, z, K, limit, v_raw, v_out) -> over
+ *   step(M, z, K, limit, v_raw, v_out[, readings, v_held]) -> over
  *
  * M (S, S+p+m), z (S+p+m) = [x, y, v_held], K (m, S) of the window, limit (m,), v_raw (m,),
- * v_out (m,): all C-contiguous float64. Writes x+ = M z into z[:S], v_raw = -K x+, v_out =
+ * v_out (m,): all C-contiguous float64. With ``readings`` (p floats) and ``v_held`` (m floats),
+ * any sequences, first writes them into z[S:] (what the caller would do with two numpy slice
+ * assignments, at a fraction of their cost). Writes x+ = M z into z[:S], v_raw = -K x+, v_out =
  * v_raw clamped to +-limit (NaN to 0 V), and returns whether anything was clamped. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -25,9 +27,34 @@ static int get(PyObject *o, Py_buffer *b, int writable, const char *name) {
     return 0;
 }
 
+static double *z_of(Py_buffer *b) { return (double *)b->buf; }
+
+/* n floats of sequence o into dst; -1 (exception set) when o is not n numbers. */
+static int fill(double *dst, Py_ssize_t n, PyObject *o, const char *name) {
+    PyObject *f = PySequence_Fast(o, name);
+    if (f == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(f) != n) {
+        PyErr_Format(PyExc_ValueError, "%s must have %zd values, got %zd", name, n, PySequence_Fast_GET_SIZE(f));
+        Py_DECREF(f);
+        return -1;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(f);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double v = PyFloat_AsDouble(items[i]);
+        if (v == -1.0 && PyErr_Occurred()) { Py_DECREF(f); return -1; }
+        dst[i] = v;
+    }
+    Py_DECREF(f);
+    return 0;
+}
+
 static PyObject *step(PyObject *self, PyObject *args) {
-    PyObject *oM, *oz, *oK, *ol, *or_, *ov;
-    if (!PyArg_ParseTuple(args, "OOOOOO", &oM, &oz, &oK, &ol, &or_, &ov)) return NULL;
+    PyObject *oM, *oz, *oK, *ol, *or_, *ov, *oy = NULL, *oh = NULL;
+    if (!PyArg_ParseTuple(args, "OOOOOO|OO", &oM, &oz, &oK, &ol, &or_, &ov, &oy, &oh)) return NULL;
+    if ((oy == NULL) != (oh == NULL)) {
+        PyErr_SetString(PyExc_TypeError, "readings and v_held go together");
+        return NULL;
+    }
     Py_buffer bM, bz, bK, bl, br, bv;
     if (get(oM, &bM, 0, "M")) return NULL;
     if (get(oz, &bz, 1, "z")) { PyBuffer_Release(&bM); return NULL; }
@@ -43,10 +70,12 @@ static PyObject *step(PyObject *self, PyObject *args) {
     PyObject *result = NULL;
     Py_ssize_t N = bz.len / 8, m = bl.len / 8;
     Py_ssize_t S = (m > 0 && bK.len / 8 % m == 0) ? bK.len / 8 / m : -1;
-    if (S <= 0 || S > MAX_STATES || bM.len / 8 != S * N || N <= S || br.len / 8 != m || bv.len / 8 != m) {
+    if (S <= 0 || S > MAX_STATES || bM.len / 8 != S * N || N < S + m || br.len / 8 != m || bv.len / 8 != m) {
         PyErr_SetString(PyExc_ValueError, "inconsistent shapes: M (S, N), z (N,), K (m, S), limit, v_raw, v_out (m,)");
         goto done;
     }
+    if (oy != NULL && (fill(z_of(&bz) + S, N - S - m, oy, "readings") || fill(z_of(&bz) + N - m, m, oh, "v_held")))
+        goto done;
     {
         const double *M = bM.buf, *K = bK.buf, *lim = bl.buf;
         double *z = bz.buf, *vr = br.buf, *vo = bv.buf;
@@ -80,7 +109,8 @@ done:
 }
 
 static PyMethodDef methods[] = {
-    {"step", step, METH_VARARGS, "step(M, z, K, limit, v_raw, v_out) -> over: observer, law, clamp"},
+    {"step", step, METH_VARARGS,
+     "step(M, z, K, limit, v_raw, v_out[, readings, v_held]) -> over: observer, law, clamp"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -48,10 +48,10 @@ class UpdateCore:
         taken, the law's ``window``. Leaves ``x``, ``v_raw`` and ``v_out``; returns whether the
         clamp acted."""
         z, S, p = self.z, self.S, self.p
+        if self.c:  # the C side writes readings and v_held into z
+            return _core.step(self.M, z, self.K[window], self.limit, self.v_raw, self.v_out, readings, v_held)
         z[S:S + p] = readings
         z[S + p:] = v_held
-        if self.c:
-            return _core.step(self.M, z, self.K[window], self.limit, self.v_raw, self.v_out)
         x = self.M @ z
         z[:S] = x
         np.negative(self.K[window] @ x, out=self.v_raw)

@@ -266,6 +266,11 @@ class Controller:
             self._core.limit[:] = self._limit
             self._z = self._core.z
             self.x = self._xv = self._core.x
+            c = self._core
+            # The call's arguments per window, bound once (the update is one C call and no numpy).
+            self._core_args = [(c.M, c.z, k, c.limit, c.v_raw, c.v_out) for k in c.K]
+            self._core_step = _corelib._core.step
+            self._windows = (d.interval_steps, d.n_windows)
 
     def _clock(self):
         if self.clock is None:
@@ -460,8 +465,10 @@ class Controller:
         self.k_last = k
         c = self._core
         if c is not None:  # the compiled core: observer, the law of step k + 1's window, clamp
-            w = d.window_at(k + 1)
-            self._over = c.step(sample.readings, self.v_held, w)
+            ist, nw = self._windows
+            w = (k + 1) // ist % nw  # d.window_at(k + 1)
+            # = c.step(readings, v_held, w), without its Python frame
+            self._over = self._core_step(*self._core_args[w], sample.readings, self.v_held)
             if self.x is not self._xv:  # rebound (by the gap's prediction, or a caller's initial state)
                 self.x = self._xv
             st.samples += 1

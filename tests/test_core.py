@@ -86,6 +86,15 @@ def test_c_core_refuses_bad_arrays(design):
         _core.step(c.M, c.z[:-1], c.K[0], c.limit, c.v_raw, c.v_out)
     with pytest.raises(TypeError, match="float64"):
         _core.step(c.M.astype(np.float32), c.z, c.K[0], c.limit, c.v_raw, c.v_out)
+    y, vh = [0.0] * design.n_inputs, [0.0] * design.n_outputs
+    with pytest.raises(ValueError, match="readings must have"):
+        _core.step(c.M, c.z, c.K[0], c.limit, c.v_raw, c.v_out, y[:-1], vh)
+    with pytest.raises(ValueError, match="v_held must have"):
+        _core.step(c.M, c.z, c.K[0], c.limit, c.v_raw, c.v_out, y, vh + [0.0])
+    with pytest.raises(TypeError):
+        _core.step(c.M, c.z, c.K[0], c.limit, c.v_raw, c.v_out, ["a"] * design.n_inputs, vh)
+    with pytest.raises(TypeError, match="go together"):
+        _core.step(c.M, c.z, c.K[0], c.limit, c.v_raw, c.v_out, y)
 
 
 # ---------------------------------------------------------------- the core in the runtime (issue 16)
