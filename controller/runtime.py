@@ -577,7 +577,7 @@ class Controller:
         limit, pending, periodic = self._limit, self._pending, self.periodic
         loss_periods, status = sup.t.loss_periods, sup.status
         core = self._core  # its clamp serves when update() is the runtime's own (a sweep's adds its plan)
-        fast = core is not None and o.control and type(self).update is Controller.update
+        fast = core is not None and o.control and getattr(self.update, "__func__", None) is Controller.update
         if core is not None:
             core.limit[:] = limit
         since_sample = 0

@@ -292,3 +292,23 @@ def test_the_guards_and_nan_act_alike_in_both_cores(monkeypatch, readings):
         assert rc == rp == runtime.ExitReason.DURATION
         assert cc.stats.clamped == cp.stats.clamped >= 3000 - 800 - 10
         assert all(v == 0.0 for s in spc[810:] for v in s) and all(p == 0.0 and o for p, o in sc[810:])
+
+
+@needs_c
+def test_an_update_overridden_is_clamped_from_what_it_returns():
+    """A caller that wraps ``update`` (as a sweep adds its plan) gets its own voltages clamped and
+    sent, not the core's: the loop takes the core's clamp only for the runtime's own update."""
+    from plant_emulator.realtime import FakeClock
+
+    d = rd.build(rigmod.load("steel-cantilever"), 5000, check_truth=False)
+    clock = FakeClock()
+    link = _ScriptedLink(_script(d, 300, np.random.default_rng(6)), clock)
+    ctl = runtime.Controller(d, link, options=runtime.Options(core="c", duration=250 * d.dt, supervise=False,
+                                                              saturation_time=0), clock=clock)
+    inner = ctl.update
+    ctl.update = lambda s: None if (v := inner(s)) is None else v + 1e6  # noqa: E731
+    ctl.amp_state = runtime.State.ARMED
+    assert ctl.run(arm=False) == runtime.ExitReason.DURATION and ctl.core == "c"
+    sp = [m.voltages for m in link.sent if type(m).__name__ == "Setpoint"]
+    assert len(sp) > 200 and all(s == (float(d.clamp[0]),) for s in sp[:-3])  # the last three: safe_stop's 0 V
+    assert ctl.stats.clamped == len(sp) - 3

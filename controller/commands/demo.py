@@ -322,6 +322,7 @@ def run(args) -> int:
         "lateness_p99_us": max((s["lateness_us"]["p99"] or 0) for s in stats),
         "compute_p50_us": final["compute_us"]["p50"],
         "busy_p50_us": final["busy_us"]["p50"],
+        "core": final.get("core"),  # which update core ran (controller.runtime, auto)
         "faults": [f for s in stats for f in s["faults"]],
         "log": logged,
         "warnings": warnings,
