@@ -270,7 +270,7 @@ class Controller:
             # The call's arguments per window, bound once (the update is one C call and no numpy).
             self._core_args = [(c.M, c.z, k, c.limit, c.v_raw, c.v_out) for k in c.K]
             self._core_step = _corelib._core.step
-            self._windows = (d.interval_steps, d.n_windows)
+            self._window_at = d.window_at  # the design's schedule, whatever it is (not inlined)
 
     def _clock(self):
         if self.clock is None:
@@ -465,8 +465,7 @@ class Controller:
         self.k_last = k
         c = self._core
         if c is not None:  # the compiled core: observer, the law of step k + 1's window, clamp
-            ist, nw = self._windows
-            w = (k + 1) // ist % nw  # d.window_at(k + 1)
+            w = self._window_at(k + 1)
             # = c.step(readings, v_held, w), without its Python frame
             self._over = self._core_step(*self._core_args[w], sample.readings, self.v_held)
             if self.x is not self._xv:  # rebound (by the gap's prediction, or a caller's initial state)
