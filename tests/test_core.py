@@ -203,6 +203,10 @@ def _script(d, n, rng, handshake_at=None, hs=None, burst_from=None):
             b = [b[0], b[0]]  # a duplicate in the same cycle
         if k % 700 == 350:
             b = []  # a cycle whose sample does not come (it waits, then goes stale)
+        if k % 250 == 100:  # a stalled cycle: three samples queued, all taken at once
+            for _ in range(2):
+                seq += 1
+                b.append(Sample(seq & 0xFFFF, seq * 200, _readings(rng, d, k)))
         batches.append(b)
     return batches
 
@@ -231,7 +235,8 @@ def _run_loop(d, which, batches, monkeypatch, supervise=True):
 def test_the_loop_sends_the_same_setpoints_in_both_cores(monkeypatch):
     """The loop itself (fake clock, scripted amplifier) with core c and core python: the same
     setpoints, supervisor inputs (peak command, clamped), clamped count, max command and sent
-    volts, through lost samples, duplicates, a late sample and a mid-run handshake that lowers the
+    volts, through lost samples, duplicates, several samples in one cycle, a late sample and a
+    mid-run handshake that lowers the
     effective clamp to one LSB below the design's (the acceptance rule's lowest): the C core's limit
     follows it, so no setpoint exceeds it."""
     from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
