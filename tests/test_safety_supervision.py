@@ -317,7 +317,7 @@ link.close()
 
 
 @pytest.mark.parametrize("what", ["disarm", "handshake"])
-def test_the_amplifiers_state_is_supervised_over_can(design, in_netns, what, tmp_path):
+def test_the_amplifiers_state_is_supervised_over_can(design, in_netns, what, loop_core, tmp_path):
     """Over udp_multicast: a third node sends DISARM (as a second controller would) or a HANDSHAKE
     that does not match the design (an amplifier rebooted with another configuration, or a
     duplicate node) 1.5 s into the run. The controller ends with exit 3 and says why."""
@@ -334,7 +334,7 @@ def test_the_amplifiers_state_is_supervised_over_can(design, in_netns, what, tmp
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
         assert intr.stdout.readline().strip() == "ready", intr.stderr.read()
         ctl = subprocess.Popen([*in_netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
-                                "--json", "--impulse", "0.1", "--duration", "10"], stdout=subprocess.PIPE,
+                                "--json", "--impulse", "0.1", "--duration", "10", "--core", loop_core], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
         iout, ierr = intr.communicate("go\n", timeout=60)
         assert intr.returncode == 0, ierr
@@ -346,7 +346,7 @@ def test_the_amplifiers_state_is_supervised_over_can(design, in_netns, what, tmp
         eout, _ = emu.communicate(timeout=20)
     s = json.loads(out)
     want = "amplifier_disarmed" if what == "disarm" else "handshake_changed"
-    assert ctl.returncode == 3 and s["reason"] == want, (s, err)
+    assert ctl.returncode == 3 and s["reason"] == want and s["core"] == loop_core, (s, err)
     assert err.strip().startswith(f"control: fault {want}: ")
     es = json.loads(eout.strip().splitlines()[-1])
     assert es["max_abs_voltage_v"] <= es["clamp_v"][0] and es["trace"][-1]["v"] == 0.0
@@ -358,7 +358,7 @@ def test_the_amplifiers_state_is_supervised_over_can(design, in_netns, what, tmp
     assert t_end - t_event < 5.0
 
 
-def test_a_diverging_loop_is_stopped_over_can(design, in_netns, tmp_path):
+def test_a_diverging_loop_is_stopped_over_can(design, in_netns, loop_core, tmp_path):
     """The piezo wired backwards, over udp_multicast in a private namespace: stopped as over the pty."""
     url = "can://udp_multicast/239.74.163.2"
     rig = tmp_path / "can.toml"
@@ -369,7 +369,8 @@ def test_a_diverging_loop_is_stopped_over_can(design, in_netns, tmp_path):
     try:
         json.loads(emu.stdout.readline())
         ctl = subprocess.run([*in_netns, sys.executable, "-m", "controller.cli", "control", design[1], "--link", url,
-                              "--json", "--impulse", "0.1", "--duration", "3"], capture_output=True, text=True,
+                              "--json", "--impulse", "0.1", "--duration", "3", "--core", loop_core], capture_output=True,
+                             text=True,
                              env=ENV, cwd=ROOT, timeout=60)
         time.sleep(0.1)
     finally:
@@ -381,5 +382,6 @@ def test_a_diverging_loop_is_stopped_over_can(design, in_netns, tmp_path):
           f"{m['peak_v']:.0f} V, at the clamp {m['clamped_s'] * 1e3:.1f} ms, first large -> 0 V {m['large_to_0v_s']}; "
           f"missed {s['missed_fraction']:.0%}; {s['faults']}")
     assert ctl.returncode == 3 and s["reason"] in ("diverging", "saturated", "adc_saturated", "overrun"), s
+    assert s["core"] == loop_core
     assert m["clamped_s"] < CLAMPED_BOUND and es["state"] == "IDLE", m
     assert ctl.stderr.strip().startswith(f"control: fault {s['reason']}: ")
