@@ -116,4 +116,9 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_core", "The runtime's update step in C.", -1, methods};
 
-PyMODINIT_FUNC PyInit__core(void) { return PyModule_Create(&module); }
+/* API 2: step() takes readings and v_held. controller.core refuses an older build (stale .so). */
+PyMODINIT_FUNC PyInit__core(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m != NULL && PyModule_AddIntConstant(m, "API", 2) != 0) { Py_DECREF(m); return NULL; }
+    return m;
+}

@@ -10,10 +10,17 @@ from __future__ import annotations
 
 import numpy as np
 
+#: The C interface this module calls (``_core.API``): a build from an older source is not used.
+API = 2
+
 try:
     from . import _core  # type: ignore[attr-defined]
 
     BACKEND = "c"
+    if getattr(_core, "API", 1) != API:
+        BACKEND = (f"python (compiled core not available: {_core.__file__} is an older build, API "
+                   f"{getattr(_core, 'API', 1)} not {API}; rebuild it)")
+        _core = None
 except ImportError as exc:  # not built (no compiler at install time): the numpy path
     _core = None
     BACKEND = f"python (compiled core not available: {exc})"
