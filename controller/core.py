@@ -10,10 +10,17 @@ from __future__ import annotations
 
 import numpy as np
 
+#: The C interface this module calls (``_core.API``): a build from an older source is not used.
+API = 2
+
 try:
     from . import _core  # type: ignore[attr-defined]
 
     BACKEND = "c"
+    if getattr(_core, "API", 1) != API:
+        BACKEND = (f"python (compiled core not available: {_core.__file__} is an older build, API "
+                   f"{getattr(_core, 'API', 1)} not {API}; rebuild it)")
+        _core = None
 except ImportError as exc:  # not built (no compiler at install time): the numpy path
     _core = None
     BACKEND = f"python (compiled core not available: {exc})"
@@ -28,7 +35,8 @@ class UpdateCore:
         AL = d.A @ d.L
         self.M = np.ascontiguousarray(np.hstack([d.A - AL @ d.C, AL, d.B]), dtype=float)
         self.K = [np.ascontiguousarray(k, dtype=float) for k in d.K]
-        self.limit = np.ascontiguousarray(d.clamp, dtype=float)
+        # A copy: the runtime lowers it to the amplifier's limit, which must not change the design.
+        self.limit = np.array(d.clamp, dtype=float)
         self.z = np.zeros(S + p + m)
         self.v_raw = np.zeros(m)
         self.v_out = np.zeros(m)
@@ -47,10 +55,10 @@ class UpdateCore:
         taken, the law's ``window``. Leaves ``x``, ``v_raw`` and ``v_out``; returns whether the
         clamp acted."""
         z, S, p = self.z, self.S, self.p
+        if self.c:  # the C side writes readings and v_held into z
+            return _core.step(self.M, z, self.K[window], self.limit, self.v_raw, self.v_out, readings, v_held)
         z[S:S + p] = readings
         z[S + p:] = v_held
-        if self.c:
-            return _core.step(self.M, z, self.K[window], self.limit, self.v_raw, self.v_out)
         x = self.M @ z
         z[:S] = x
         np.negative(self.K[window] @ x, out=self.v_raw)
