@@ -139,12 +139,24 @@ class RingLog:
         kinds = list(sensor_kinds or ["strain"] * n_inputs)
         self.i_strain = [i for i, k in enumerate(kinds) if k == "strain"]
         self.i_disp = [i for i, k in enumerate(kinds) if k != "strain"]
-        self.t_us = np.zeros(capacity, np.int64)
-        self.sensors = np.zeros((capacity, n_inputs))
+        # The loop stores references (a list store each, ~25 ns; the row's numpy stores cost ~10 us
+        # in the loop); the sender turns whole batches into these arrays (_materialize).
+        self._t = [0] * capacity
+        self._rd = [None] * capacity
+        self._x = [None] * capacity
+        self._vc = [None] * capacity
+        self._vs = [None] * capacity
+        self._w = [0] * capacity
+        self._late = [0] * capacity
+        self._comp = [0] * capacity
+        self._conv = 0  # rows turned into arrays
+        self._conv_lock = threading.Lock()
+        self._t_us = np.zeros(capacity, np.int64)
+        self._sensors = np.zeros((capacity, n_inputs))
         self.modal = np.zeros((capacity, self.n_modes))
         self.modal_rate = np.zeros((capacity, self.n_modes))
         self.v_cmd = np.zeros((capacity, n_outputs))
-        self.v_sent = np.zeros((capacity, n_outputs))
+        self._v_sent = np.zeros((capacity, n_outputs))
         self.window = np.zeros((capacity, 1))
         self.late = np.zeros((capacity, 1))
         self.compute = np.zeros((capacity, 1))
@@ -220,28 +232,77 @@ class RingLog:
 
     def row(self, device_time_us: int, readings, x, v_cmd, v_sent, window: int, late_ns: int,
             compute_ns: int) -> None:
-        """One loop row (called from the loop: array stores only)."""
-        # Unwrap the amplifier's u32 microsecond clock.
-        if self._last_us is not None and device_time_us < self._last_us - (1 << 31):
-            self._wrap_base += 1 << 32
-        self._last_us = device_time_us
+        """One loop row (called from the loop: list stores only, no numpy, no rerun). ``readings``
+        is kept as given (a sample's tuple); ``x``, ``v_cmd`` and ``v_sent`` are copied."""
         i = self.written % self.cap
-        n = self.n_modes
-        self.t_us[i] = self._wrap_base + device_time_us
-        self.sensors[i] = readings
-        self.modal[i] = x[:n]
-        self.modal_rate[i] = x[n:2 * n]
-        self.v_cmd[i] = v_cmd
-        self.v_sent[i] = v_sent
-        self.window[i, 0] = window + 1
-        self.late[i, 0] = late_ns * 1e-3
-        self.compute[i, 0] = compute_ns * 1e-3
+        self._t[i] = device_time_us
+        self._rd[i] = readings
+        self._x[i] = x.copy()
+        self._vc[i] = v_cmd.copy() if hasattr(v_cmd, "copy") else tuple(v_cmd)
+        self._vs[i] = tuple(v_sent)
+        self._w[i] = window
+        self._late[i] = late_ns
+        self._comp[i] = compute_ns
         self.written += 1
+
+    def _materialize(self) -> int:
+        """Turn the rows stored since the last call into the arrays, in whole batches (one numpy
+        conversion per field and batch); returns the rows written up to which they are current."""
+        with self._conv_lock:
+            w, r, cap, n = self.written, self._conv, self.cap, self.n_modes
+            if w - r > cap:  # lapped: the oldest are gone (counted by the sender as dropped)
+                r = w - cap
+            while r < w:
+                a = r % cap
+                b = min(cap, a + (w - r))
+                sl = slice(a, b)
+                t = np.fromiter(self._t[sl], np.int64, b - a)
+                # Unwrap the amplifier's u32 microsecond clock: a step back by more than half its
+                # range is a wrap.
+                prev = np.empty_like(t)
+                prev[0] = t[0] if self._last_us is None else self._last_us
+                prev[1:] = t[:-1]
+                wraps = np.cumsum(t < prev - (1 << 31))
+                self._t_us[sl] = t + self._wrap_base + (wraps << 32)
+                self._wrap_base += int(wraps[-1]) << 32
+                self._last_us = int(t[-1])
+                self._sensors[sl] = np.array(self._rd[sl], float)
+                x = np.asarray(self._x[sl], float)
+                self.modal[sl] = x[:, :n]
+                self.modal_rate[sl] = x[:, n:2 * n]
+                self.v_cmd[sl] = np.asarray(self._vc[sl], float)
+                self._v_sent[sl] = np.asarray(self._vs[sl], float)
+                self.window[sl, 0] = np.fromiter(self._w[sl], float, b - a) + 1
+                self.late[sl, 0] = np.fromiter(self._late[sl], float, b - a) * 1e-3
+                self.compute[sl, 0] = np.fromiter(self._comp[sl], float, b - a) * 1e-3
+                for lst in (self._rd, self._x, self._vc, self._vs):  # release the references
+                    lst[sl] = [None] * (b - a)
+                r += b - a
+            self._conv = w
+            return w
+
+    @property
+    def t_us(self) -> np.ndarray:
+        """Device time [us] of each row (unwrapped), by ring slot."""
+        self._materialize()
+        return self._t_us
+
+    @property
+    def sensors(self) -> np.ndarray:
+        """Readings [SI] of each row, by ring slot."""
+        self._materialize()
+        return self._sensors
+
+    @property
+    def v_sent(self) -> np.ndarray:
+        """Voltages sent [V] of each row, by ring slot."""
+        self._materialize()
+        return self._v_sent
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """A text event at device time ``t`` [s] (default: the newest row's). Not for the loop."""
         if t is None and self.written:
-            t = self.t_us[(self.written - 1) % self.cap] * 1e-6
+            t = self.t_us[(self.written - 1) % self.cap] * 1e-6  # (materialises the rows so far)
         with self._ev_lock:
             self._events.append((t, text, level))
 
@@ -261,7 +322,7 @@ class RingLog:
             self.error = self.error or f"{type(exc).__name__}: {exc}"
 
     def _ship_rows(self) -> None:
-        w = self.written
+        w = self._materialize()
         r = self.sent
         if w - r > self.cap:  # lapped: the oldest rows are gone
             self.dropped += w - r - self.cap
@@ -270,17 +331,17 @@ class RingLog:
             return
         idx = np.arange(r, w) % self.cap
         rr, rec = self.rr, self.rec
-        tt = self.t_us[idx] * 1e-6
+        tt = self._t_us[idx] * 1e-6
         self._batch_t0 = float(tt[0])
         t = rr.TimeColumn("t", duration=tt)
-        s = self.sensors[idx]
+        s = self._sensors[idx]
         cols = {
             PATHS["strain"]: s[:, self.i_strain] * 1e6,
             PATHS["disp"]: s[:, self.i_disp] * 1e6,
             PATHS["q"]: self.modal[idx],
             PATHS["qd"]: self.modal_rate[idx],
             PATHS["v_cmd"]: self.v_cmd[idx],
-            PATHS["v_sent"]: self.v_sent[idx],
+            PATHS["v_sent"]: self._v_sent[idx],
             PATHS["window"]: self.window[idx],
             PATHS["late"]: self.late[idx],
             PATHS["compute"]: self.compute[idx],
@@ -307,13 +368,13 @@ class RingLog:
                                     columns=rr.Clear.columns(is_recursive=[False] * jump.size), recording=rec)
                 self.gaps += int(jump.size)
         self._last_sent_t = float(tt[-1])
-        clamped = np.abs(self.v_cmd[idx] - self.v_sent[idx]) > 1e-9
+        clamped = np.abs(self.v_cmd[idx] - self._v_sent[idx]) > 1e-9
         for j in range(clamped.shape[1]):
             col = np.concatenate([[self._clamping[j]], clamped[:, j]])
             on = np.flatnonzero(~col[:-1] & col[1:])
             for k in on[:20]:  # a few per batch is enough to see where the clamp acted
                 self.event(f"clamp acts on output {j + 1}: {self.v_cmd[idx[k], j]:.1f} V commanded, "
-                           f"{self.v_sent[idx[k], j]:.1f} V sent", "WARN", float(tt[k]))
+                           f"{self._v_sent[idx[k], j]:.1f} V sent", "WARN", float(tt[k]))
             self._clamping[j] = bool(col[-1])
 
     def _ship_events(self) -> None:

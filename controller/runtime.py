@@ -502,46 +502,77 @@ class Controller:
         d, link, st, o, log = self.d, self.link, self.stats, self.o, self.log
         clock = self.clock
         now = clock.now_ns
+        # The device is the clock master, as a real ADC is: a cycle starts when its sample
+        # arrives (blocked in the kernel: no timer of our own, no spin, so a second fixed-rate loop
+        # is not put in series with the device's). The Rate holds the expected arrivals t0 + k T
+        # (k: the sample's index since the first): a timeout for stale cycles and link loss, and the
+        # reference for lateness and the overrun count.
         rate = Rate(round(d.dt * 1e9), clock)
-        # Deadlines a third of a period after sample arrivals: the sample of a cycle is usually
-        # there when it starts, and the wait budget covers the jitter.
-        rate.t0 += rate.period // 3
-        wait_ns, slice_ns = round(o.wait * rate.period), int(MAX_SLEEP * 1e9)
+        period = rate.period
+        # t0 follows the earliest arrival seen (a sample read later was delayed on the way or by
+        # us), creeping later by 1/4096 of a period per cycle so a device clock up to ~240 ppm slower
+        # than ours is followed too.
+        creep = max(1, period >> 12)
+        wait_ns, slice_ns = round(o.wait * period), int(MAX_SLEEP * 1e9)
         end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
         limit, pending, periodic = self._limit, self._pending, self.periodic
         loss_periods, status = sup.t.loss_periods, sup.status
         since_sample = 0
+        k0 = self._unwrap(pending[-1].seq) if pending else 0
+        absorb, recv, recv_all = self._absorb, link.recv, link.recv_all
         while True:
             if stop():
                 return ExitReason.STOPPED
-            if rate.k * rate.period > end_ns:
+            if rate.k * period > end_ns:
                 return ExitReason.DURATION
-            late = rate.wait(stop)
-            if late is None:
-                return ExitReason.STOPPED
-            start = rate.start
-            st.missed += rate.skipped
-            # read
-            for m in link.recv_all():
-                s = self._absorb(m)
+            # read: what has come; if no sample, wait for it until the expected arrival plus the
+            # wait budget, in slices between which stop() is asked
+            for m in recv_all():
+                s = absorb(m)
                 if s is not None:
                     pending.append(s)
             if not pending:
-                # The sample is late: wait for it within the cycle's budget, blocked in the
-                # kernel (a spinning wait would take the CPU the emulator needs on a small host).
-                deadline = rate.deadline
+                give_up = rate.t0 + rate.k * period + wait_ns
                 while True:
-                    left = wait_ns - (now() - deadline)
+                    t = now()
+                    left = give_up - t
                     if left <= 0:
                         break
-                    s = self._absorb(link.recv(min(left, slice_ns) * 1e-9))
+                    s = absorb(recv(min(left, slice_ns) * 1e-9))
                     if s is not None:
                         pending.append(s)
+                        for m in recv_all():  # and whatever came with it
+                            s = absorb(m)
+                            if s is not None:
+                                pending.append(s)
                         break
+                    if now() == t:  # a clock that does not move while the link waits (tests)
+                        clock.sleep_until(t + min(left, slice_ns))
                     if left > slice_ns and stop():
                         return ExitReason.STOPPED
-                st.waited += 1
-                start = now()  # compute time counts from the sample, not the wait
+                if pending:
+                    st.waited += 1
+            start = now()
+            rate.t0 += creep
+            rate.skipped = 0
+            late = 0
+            if pending:
+                # The newest sample sets the cycle; the valid ones before it were not answered.
+                k_last, kn = self.k_last, self._unwrap(pending[-1].seq)
+                for i in range(len(pending) - 1):
+                    if k_last is None or self._unwrap(pending[i].seq) > k_last:
+                        rate.skipped += 1
+                if k_last is None or kn > k_last:  # (an old or repeated one does not move the cycle)
+                    rate.k = kn - k0
+                due = rate.t0 + rate.k * period
+                late = start - due
+                if late < 0:  # earlier than any before: the device's phase
+                    rate.t0 += late
+                    late = 0
+                # A cycle late by a period or more is not a miss by itself: nothing newer had come
+                # (the device or the link was late); an overrun of ours shows as samples superseded.
+                rate.missed += rate.skipped
+            st.missed += rate.skipped
             # update
             t_upd = now()
             v = None

@@ -4,11 +4,12 @@
 excitation), advanced one fixed step at a time; :func:`serve` runs it in real time on a link.
 
 Each step ``k`` (device time ``t_k = k dt``):
-1. the sensors read the state ``x_k`` and a :class:`Sample` (``seq = k mod 2^16``,
-   ``device_time_us = floor(t_k 1e6 + 0.5) mod 2^32``) goes out at once (lowest latency);
-2. received messages are drained: commands act in order, setpoints are validated and the newest
-   valid one wins (a controller answering sample ``k - 1`` is applied at ``t_k``: one sample of
-   delay, as a real amplifier sampled and driven on the same clock);
+1. the messages received since step ``k - 1`` are read, then the sensors read the state ``x_k``
+   and a :class:`Sample` (``seq = k mod 2^16``, ``device_time_us = floor(t_k 1e6 + 0.5) mod 2^32``)
+   goes out;
+2. the messages read act: commands in order, setpoints are validated and the newest valid one
+   wins (a controller answering sample ``k - 1`` is applied at ``t_k``: one sample of delay, as a
+   real amplifier sampled and driven on the same clock, however fast the controller answers);
 3. the safety logic and the amplifier give the voltages held over ``[t_k, t_k+1)``, the
    excitation the nodal forces, and the exact ZOH step gives ``x_k+1``;
 4. a Status heartbeat every ``1 / heartbeat`` s (and after every command).
@@ -35,7 +36,7 @@ from firmware_protocol.messages import (COMM_BAD_FRAMES, COMM_WINDOW, PROTOCOL_V
 
 from . import excitation as exmod, truth as truthmod
 from .amplifier import Amplifier
-from .realtime import ExitReason, Histogram, MonotonicClock, Rate, frozen_gc
+from .realtime import ExitReason, Histogram, MonotonicClock, Rate, frozen_gc, timer_slack
 from .rig import EmulatorConfig, Rig
 from .safety import Safety
 from .wire import describe as describe_amplifier
@@ -43,6 +44,10 @@ from .sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard (README: 20 Hz)
 MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
+#: At most this fraction of a period is spun before each deadline (the rest is slept, with a
+#: timer slack of 1 us): on a 2-core host a longer spin takes the CPU the controller and the pty's
+#: kernel worker need (measured: 100 us of 100 at 10 kHz starved the link).
+MAX_SPIN_FRACTION = 0.25
 
 
 @dataclass
@@ -301,7 +306,9 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, c
     # A real amplifier drops frames the peer does not read; it never blocks its loop on them.
     link.write_timeout = 0.0
     st = emu.stats
-    clock = clock or MonotonicClock(round(emu.options.spin * 1e9))
+    if clock is None:
+        timer_slack()  # wake-ups within a few us of the deadline: a short spin suffices
+        clock = MonotonicClock(min(round(emu.options.spin * 1e9), round(MAX_SPIN_FRACTION * emu.dt * 1e9)))
     dt_us = emu.dt * 1e6
     hb_every = max(1, round(emu.rate / emu.config.heartbeat))
     hs_every = max(1, round(emu.rate * HANDSHAKE_REPEAT))
@@ -338,16 +345,21 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, c
                     break
                 start = rate.start
                 if rate.skipped:  # a whole period or more late: skip, do not burst
-                    emu.skip(rate.skipped)
+                    emu.skip(min(rate.skipped, end_k - emu.k))  # never past the duration
+                    if emu.k >= end_k:
+                        break
                 k = emu.k
-                # 1. sample of the current state, first
+                # What came before t_k is read before sample k goes out: a controller that answers
+                # sample k within microseconds (it wakes on the sample) still has its setpoint
+                # applied from t_k+1 on, the one sample of delay its design predicts away.
+                msgs = recv_all()
+                # 1. sample of the current state
                 if heard:
                     send(Sample(k & 0xFFFF, int(k * dt_us + 0.5) & 0xFFFFFFFF, tuple(emu.readings())))  # half up, as the spec
                 elif k % hs_every == 0:
                     send(emu.handshake())
                     st.handshakes += 1
                 # 2. messages
-                msgs = recv_all()
                 if msgs:
                     heard = True
                     w = wall()

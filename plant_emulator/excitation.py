@@ -96,19 +96,12 @@ class Random(Source):
     _gain: float = field(default=1.0, repr=False)
 
     def __post_init__(self) -> None:
-        from scipy import signal
-
-        nyq = 0.5 / self.dt
-        fc = min(self.frequency, 0.95 * nyq)
-        sos = signal.butter(4, fc / nyq, output="sos")
-        self._sos = [tuple(float(c) for c in row) for row in sos]
+        # Closed form, no scipy: a RANDOM command designs this inside the emulator's loop, where
+        # importing scipy.signal and filtering a 32768-sample impulse stalled it for 0.5 s.
+        self._sos = butter4_sos(self.frequency, self.dt)
         self._state = [[0.0, 0.0] for _ in self._sos]
         self._rng = random.Random(self.seed)
-        # Output RMS of unit white noise = sqrt(sum of the impulse response squared).
-        imp = np.zeros(1 << 15)
-        imp[0] = 1.0
-        h = signal.sosfilt(sos, imp)
-        self._gain = self.amplitude / math.sqrt(float(np.sum(h * h)))
+        self._gain = self.amplitude / math.sqrt(noise_gain(self._sos))
 
     def force(self, t: float, dt: float) -> float:
         if not self.active(t, dt):
@@ -121,6 +114,46 @@ class Random(Source):
             s[1] = b2 * x - a2 * y
             x = y
         return x
+
+
+def butter4_sos(frequency: float, dt: float) -> list[tuple[float, ...]]:
+    """A 4th-order Butterworth low-pass at ``frequency`` [Hz] (at most 0.95 of Nyquist) for the
+    step ``dt`` [s], as two biquads ``(b0, b1, b2, 1, a1, a2)`` (scipy's ``sos`` layout): the
+    analog prototype's pole pairs ``s^2 + 2 sin(theta) s + 1``, ``theta = pi/8, 3 pi/8``, through
+    the bilinear transform with the cutoff pre-warped (``K = tan(pi f dt)``), unit gain at DC."""
+    nyq = 0.5 / dt
+    K = math.tan(math.pi * min(frequency, 0.95 * nyq) * dt)
+    out = []
+    for theta in (math.pi / 8, 3 * math.pi / 8):
+        a = 2.0 * math.sin(theta)
+        n = 1.0 / (1.0 + a * K + K * K)
+        b0 = K * K * n
+        out.append((b0, 2.0 * b0, b0, 1.0, 2.0 * (K * K - 1.0) * n, (1.0 - a * K + K * K) * n))
+    return out
+
+
+def noise_gain(sos) -> float:
+    """The sum of the squared impulse response of a cascade of biquads (the output variance for
+    unit white noise), exact: ``D^2 + C P C'`` with ``P = A P A' + B B'`` of its state space."""
+    A = np.zeros((0, 0))
+    B = np.ones((0,))
+    C = np.zeros((0,))
+    D = 1.0
+    for b0, b1, b2, _a0, a1, a2 in sos:
+        # One biquad in transposed direct form II: y = s0 + b0 u, s0' = -a1 s0 + s1 + (b1 - a1 b0) u,
+        # s1' = -a2 s0 + (b2 - a2 b0) u; fed by the cascade so far (x' = A x + B u, y = C x + D u).
+        As = np.array([[-a1, 1.0], [-a2, 0.0]])
+        Bs = np.array([b1 - a1 * b0, b2 - a2 * b0])
+        n = A.shape[0]
+        A2 = np.zeros((n + 2, n + 2))
+        A2[:n, :n] = A
+        A2[n:, :n] = np.outer(Bs, C)
+        A2[n:, n:] = As
+        A, B = A2, np.concatenate([B, Bs * D])
+        C, D = np.concatenate([b0 * C, [1.0, 0.0]]), b0 * D
+    n = A.shape[0]
+    P = np.linalg.solve(np.eye(n * n) - np.kron(A, A), np.outer(B, B).ravel()).reshape(n, n)
+    return float(D * D + C @ P @ C)
 
 
 def from_rig(ex, node: int, dt: float) -> Source | None:

@@ -199,6 +199,18 @@ def frozen_gc():
         gc.unfreeze()
 
 
+def timer_slack(ns: int = 1000) -> bool:
+    """Set this thread's timer slack [ns] (Linux ``PR_SET_TIMERSLACK``; the default 50 us lets
+    every sleep wake up to 50 us late, which a sleep-then-spin loop would have to spin through).
+    False where it cannot be set. SCHED_FIFO threads have no slack anyway."""
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0) == 0  # 29: PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
 def realtime(priority: int | None = 50, cpu: int | None = None, lock: bool = True) -> dict:
     """Ask for real-time treatment: SCHED_FIFO at ``priority`` (None: leave the policy), pinning
     to ``cpu`` and locked memory. Each is tried on its own and reported as granted (its value or

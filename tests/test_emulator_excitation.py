@@ -51,6 +51,41 @@ def test_random_is_band_limited_with_the_declared_rms():
     assert spec[f > 4 * fc].sum() < 1e-3 * spec.sum()
 
 
+@pytest.mark.parametrize("fc, dt", [(200.0, 1e-4), (500.0, 2e-4), (2400.0, 2e-4), (5000.0, 2e-4), (5.0, 1e-4)])
+def test_random_filter_is_scipys_butterworth_without_scipy(fc, dt):
+    """The closed-form design (no scipy in the emulator's loop) equals scipy's ``butter(4)``:
+    the same frequency response, and the exact noise gain equals the sum of scipy's squared
+    impulse response. Tolerances: rounding (1e-12); 1e-9 for the 5 Hz filter, whose poles sit
+    within 3e-3 of z = 1 (the Lyapunov solve loses digits by its condition number, ~1e6)."""
+    from scipy import signal
+
+    from plant_emulator.excitation import butter4_sos, noise_gain
+
+    sos = butter4_sos(fc, dt)
+    ref = signal.butter(4, min(fc, 0.95 * 0.5 / dt) / (0.5 / dt), output="sos")
+    _, h = signal.sosfreqz(sos, 2048)
+    _, h_ref = signal.sosfreqz(ref, 2048)
+    tol = 1e-9 if fc < 10 else 1e-12
+    assert np.max(np.abs(h - h_ref)) < tol
+    imp = np.zeros(1 << 18)
+    imp[0] = 1.0
+    g = signal.sosfilt(ref, imp)
+    assert noise_gain(sos) == pytest.approx(float(np.sum(g * g)), rel=1e3 * tol)
+
+
+def test_a_random_command_does_not_stall_the_emulator():
+    """Designing the RANDOM filter is a closed form: well under a period's worth of work per
+    command, and scipy is not imported (it took 0.5 s inside the emulator's loop)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, time; from plant_emulator.excitation import Random; t = time.perf_counter(); "
+            "Random(4, 0.1, 0.0, 1.0, 500.0, 2e-4, 0); print(time.perf_counter() - t, 'scipy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[1] == "False"
+    assert float(out[0]) < 0.05  # measured 0.1-1 ms (scipy: 0.5 s); 50 ms leaves room for a loaded host
+
+
 def test_excitation_writes_node_forces_and_retires_finished_sources():
     ex = Excitation(n_nodes=4, dt=1e-3)
     ex.add(Impulse(node=4, amplitude=0.1, start=0.0, duration=2e-3))
