@@ -1,10 +1,13 @@
 """The fixed-rate control loop: read samples from a link, update the modal observer, run the
 law, clamp, write the setpoint (ros2_control's read / update / write), under supervision.
 
-Timing comes from the loop kernel (:mod:`plant_emulator.realtime`): absolute deadlines ``t0 + k T`` on
-an injectable monotonic clock, sleep then spin, missed cycles skipped (counted, never burst),
-lateness and compute time in histograms, gc frozen for the run. Nothing in the loop allocates
-for logging: rows go into a preallocated ring that another thread sends to rerun.
+Timing: the device is the clock master (as a real ADC is): a cycle starts when its sample arrives,
+the loop blocked in the kernel meanwhile (no timer of its own, no spin). The loop kernel's
+:class:`~plant_emulator.realtime.Rate` on an injectable monotonic clock holds the expected arrivals
+``t0 + k T``: the timeout after which a cycle runs without its sample (stale), and the reference for
+lateness; a sample superseded before it was answered is a missed cycle (counted, never burst).
+Lateness and compute time go into histograms, gc is frozen for the run. Logging stores
+references into a preallocated ring; another thread turns them into arrays and sends them to rerun.
 
 The law is pluggable: any object with ``law(k, x) -> voltages`` (the voltages [V] to hold from
 sample ``k`` on, given the observer's prediction ``x`` for that instant) and a ``window``
@@ -57,8 +60,9 @@ class AmplifierFaulted(ControlError):
 
 @dataclass
 class Options:
-    """Runtime options. ``wait`` is how long into a cycle [fraction of the period] the loop waits
-    for the sample it expects before it runs without it. Values outside their range are clamped
+    """Runtime options. ``wait`` is how long after its sample is due [fraction of the period] the
+    loop waits for it before it runs without it (a stale cycle). ``spin`` is the clock's spin
+    before a timed wait; the loop itself waits on the sample, not on a timer. Values outside their range are clamped
     into it (``spin`` 0..1 ms, ``wait`` 0..0.95, ``loss_periods`` >= 0)."""
 
     duration: float = math.inf

@@ -45,16 +45,19 @@ from .sensors import SensorBank
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard (README: 20 Hz)
 MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
 #: At most this fraction of a period is spun before each deadline (the rest is slept, with a
-#: timer slack of 1 us): on a 2-core host a longer spin takes the CPU the controller and the pty's
-#: kernel worker need (measured: 100 us of 100 at 10 kHz starved the link).
-MAX_SPIN_FRACTION = 0.25
+#: timer slack of 1 us, so a sleep wakes ~20 us late at the median): on a 2-core host a longer
+#: spin takes the CPU the controller and the pty's kernel worker need (measured: 100 us of 100 at
+#: 10 kHz starved the link), and a loaded scheduler favours the loop that uses less CPU. A spin
+#: only trims the median lateness; the misses come from wake-ups late by a period, which no spin
+#: shorter than the period removes.
+MAX_SPIN_FRACTION = 0.1
 
 
 @dataclass
 class Options:
     """Run-time choices not in the rig: ``rate`` [Hz] (0 = ``[emulator].rate`` or the control
     rate), ``schedule`` (run the rig's ``[excitation]`` from t = 0), ``spin`` [s] spent spinning
-    before each deadline instead of sleeping."""
+    before each deadline instead of sleeping (at most :data:`MAX_SPIN_FRACTION` of the period)."""
 
     rate: float = 0.0
     schedule: bool = True
@@ -77,6 +80,8 @@ class Stats:
     handshakes: int = 0
     controller_heartbeats: int = 0
     protocol_mismatches: int = 0
+    armed_steps: int = 0  # steps served or skipped while ARMED
+    fresh_steps: int = 0  # of those, served with a new setpoint since the step before
 
 
 class Emulator:
@@ -287,6 +292,8 @@ class Emulator:
             "heartbeats": st.heartbeats,
             "controller_heartbeats": st.controller_heartbeats,
             "protocol_mismatches": st.protocol_mismatches,
+            "armed_steps": st.armed_steps,
+            "steps_without_new_setpoint": st.armed_steps - st.fresh_steps,
         }
 
 
@@ -374,6 +381,10 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, c
                             answer = True
                     if answer:
                         send(status())
+                if safety.state == State.ARMED:  # the closed loop's own miss count, seen from here
+                    st.armed_steps += 1 + rate.skipped
+                    if msgs and any(type(m) is Setpoint for m in msgs):
+                        st.fresh_steps += 1
                 emu.watch_link(counters)  # COMM fault (Emulator.watch_link)
                 # 3. the device advances
                 emu.step()

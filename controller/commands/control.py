@@ -37,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
     p.add_argument("--cpu", type=argtypes.count(0, 4095), default=None, help="pin the loop to this CPU")
     p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=60.0, metavar="US",
-                   help="spin this long before each deadline instead of sleeping (default 60)")
+                   help="spin this long before a timed wait (default 60; the loop itself wakes on the sample)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--faults", metavar="SPEC", default=None,
                    help="inject faults into what this side sends, e.g. loss=0.01,flip=1e-4,die=5 "

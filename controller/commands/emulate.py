@@ -28,7 +28,7 @@ def register(sub) -> None:
     p.add_argument("--no-schedule", action="store_true",
                    help="do not run the rig's [excitation] at start; only excite on command")
     p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=100.0, metavar="US",
-                   help="spin this long before each deadline instead of sleeping, at most a quarter of the period (default 100)")
+                   help="spin this long before each deadline instead of sleeping, at most a tenth of the period (default 100)")
     p.add_argument("--realtime", action="store_true",
                    help="ask for SCHED_FIFO, locked memory (and --cpu pinning); reported in the ready line")
     p.add_argument("--priority", type=argtypes.count(1, 99), default=50, help="SCHED_FIFO priority with --realtime (default 50)")
