@@ -561,10 +561,12 @@ class Controller:
             rate.skipped = 0
             late = 0
             if pending:
-                # The newest sample sets the cycle; the valid ones before it were not answered.
+                # The newest sample sets the cycle; the valid ones before it were not answered: a
+                # missed period each, unless its cycle already ran without it (a stale cycle).
                 k_last, kn = self.k_last, self._unwrap(pending[-1].seq)
                 for i in range(len(pending) - 1):
-                    if k_last is None or self._unwrap(pending[i].seq) > k_last:
+                    ki = self._unwrap(pending[i].seq)
+                    if (k_last is None or ki > k_last) and ki - k0 >= rate.k:
                         rate.skipped += 1
                 if k_last is None or kn > k_last:  # (an old or repeated one does not move the cycle)
                     rate.k = kn - k0

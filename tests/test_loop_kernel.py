@@ -346,3 +346,94 @@ def test_a_stop_before_arming_never_arms(design):
     ctl = runtime.Controller(design, link, clock=FakeClock())
     assert ctl.run(stop=lambda: True) == ExitReason.STOPPED
     assert int(CommandCode.ARM) not in [int(m.code) for m in link.sent if isinstance(m, Command)]
+
+
+class _ScriptedLink:
+    """Samples that arrive at scripted instants of a FakeClock: ``recv(timeout)`` moves the clock
+    to the next arrival (or by the timeout), as a blocking read would; ``recv_all`` takes what
+    has arrived by now. Sent messages are kept."""
+
+    url = "scripted://"
+
+    def __init__(self, clock, arrivals):
+        self.clock, self.arrivals, self.sent = clock, list(arrivals), []
+        self.handshake, self.write_timeout = None, 0.0
+        self.counters = types.SimpleNamespace(messages_received=0, frames_bad=0)
+
+    def recv_all(self):
+        out = []
+        while self.arrivals and self.arrivals[0][0] <= self.clock.t:
+            out.append(self.arrivals.pop(0)[1])
+        return out
+
+    def recv(self, timeout=None):
+        limit = self.clock.t + round((timeout or 0.0) * 1e9)
+        if self.arrivals and self.arrivals[0][0] <= limit:
+            self.clock.t = max(self.clock.t, self.arrivals[0][0])
+            return self.arrivals.pop(0)[1]
+        self.clock.t = limit
+        return None
+
+    def send(self, m):
+        self.sent.append(m)
+
+
+import types  # noqa: E402
+
+
+def _run_scripted(design, arrivals, loss_periods=50, slow_at=None, slow_ns=0):
+    """The loop alone (no arming) on scripted sample arrivals, the law taking ``slow_ns`` of the
+    clock for sample ``slow_at``; the controller, its reason and the setpoints sent."""
+    from controller import runtime
+    from controller.supervision import Supervisor
+    from firmware_protocol.messages import Setpoint
+
+    clock = FakeClock(arrivals[0][0])
+    link = _ScriptedLink(clock, arrivals[1:])
+    law = runtime.FeedbackLaw(design)
+
+    def slow_law(k, x):
+        if k == slow_at + 1:  # the law is asked for the voltage from the next sample on
+            clock.advance(slow_ns)
+        return law(k, x)
+
+    slow_law.window = 0
+    ctl = runtime.Controller(design, link, options=runtime.Options(loss_periods=loss_periods, supervise=False),
+                             law=slow_law, clock=clock)
+    ctl.supervisor = sup = Supervisor(design, ctl._limit, loss_periods, now_ns=clock.t, growth=False,
+                                      clamp_guard=False, guards=False)
+    ctl._pending = [arrivals[0][1]]
+    reason = ctl._loop(lambda: False, sup)
+    return ctl, reason, [m for m in link.sent if isinstance(m, Setpoint)]
+
+
+def test_the_loop_wakes_on_the_sample_and_counts_what_it_could_not_answer(design):
+    """The device is the clock master: each cycle runs on its sample's arrival (lateness from the
+    earliest arrival seen: 0 or 15 us here). A cycle that takes 2.2 periods (sample 100) leaves
+    sample 101 superseded by 102 before it is answered: one missed period, and 102 starts 40 us
+    late. A sample that never comes (50) is one stale cycle, not a miss of ours; one delivered a
+    period late together with the next (150) is a stale cycle too, not also a miss. Samples that
+    stop end in link loss after loss_periods stale cycles."""
+    from firmware_protocol.messages import Sample
+
+    T = round(design.dt * 1e9)
+    zeros = tuple(0.0 for _ in range(design.n_inputs))
+    t0 = 10**9 + 30_000
+    arrivals = []
+    for k in range(200):
+        if k == 50:
+            continue  # lost: never arrives
+        t = t0 + k * T + (15_000 if k % 2 else 0)
+        if k == 150:
+            t = t0 + 151 * T + 15_000  # held back and delivered with 151
+        arrivals.append((t, Sample(k, round(k * T / 1000), zeros)))
+    arrivals.sort(key=lambda a: a[0])
+    ctl, reason, setpoints = _run_scripted(design, arrivals, loss_periods=50, slow_at=100, slow_ns=round(2.2 * T))
+    st = ctl.stats
+    assert reason == ExitReason.LINK_LOSS
+    assert st.samples == 199 and st.sample_gaps == 1  # all but 50 reach the observer
+    assert st.missed == 1  # 101 only
+    assert st.stale_cycles == 1 + 1 + 50  # 50, 150, then 50 in a row after the last sample
+    assert len(setpoints) == st.setpoints == 197  # 101 and 150 were folded into the next one's cycle
+    # 40 us less the reference's creep (1/4096 of a period a cycle since the last on-time sample)
+    assert st.late.max_us == 39 and st.late.percentile(50) in (0.0, 14.0, 15.0)
