@@ -1,10 +1,13 @@
 """The fixed-rate control loop: read samples from a link, update the modal observer, run the
 law, clamp, write the setpoint (ros2_control's read / update / write), under supervision.
 
-Timing comes from the loop kernel (:mod:`plant_emulator.realtime`): absolute deadlines ``t0 + k T`` on
-an injectable monotonic clock, sleep then spin, missed cycles skipped (counted, never burst),
-lateness and compute time in histograms, gc frozen for the run. Nothing in the loop allocates
-for logging: rows go into a preallocated ring that another thread sends to rerun.
+Timing: the device is the clock master (as a real ADC is): a cycle starts when its sample arrives,
+the loop blocked in the kernel meanwhile (no timer of its own, no spin). The loop kernel's
+:class:`~plant_emulator.realtime.Rate` on an injectable monotonic clock holds the expected arrivals
+``t0 + k T``: the timeout after which a cycle runs without its sample (stale), and the reference for
+lateness; a sample superseded before it was answered is a missed cycle (counted, never burst).
+Lateness and compute time go into histograms, gc is frozen for the run. Logging stores
+references into a preallocated ring; another thread turns them into arrays and sends them to rerun.
 
 The law is pluggable: any object with ``law(k, x) -> voltages`` (the voltages [V] to hold from
 sample ``k`` on, given the observer's prediction ``x`` for that instant) and a ``window``
@@ -61,8 +64,9 @@ class AmplifierFaulted(ControlError):
 
 @dataclass
 class Options:
-    """Runtime options. ``wait`` is how long into a cycle [fraction of the period] the loop waits
-    for the sample it expects before it runs without it. Values outside their range are clamped
+    """Runtime options. ``wait`` is how long after its sample is due [fraction of the period] the
+    loop waits for it before it runs without it (a stale cycle). ``spin`` is the clock's spin
+    before a timed wait; the loop itself waits on the sample, not on a timer. Values outside their range are clamped
     into it (``spin`` 0..1 ms, ``wait`` 0..0.95, ``loss_periods`` >= 0)."""
 
     duration: float = math.inf
@@ -567,11 +571,18 @@ class Controller:
         d, link, st, o, log = self.d, self.link, self.stats, self.o, self.log
         clock = self.clock
         now = clock.now_ns
+        # The device is the clock master, as a real ADC is: a cycle starts when its sample
+        # arrives (blocked in the kernel: no timer of our own, no spin, so a second fixed-rate loop
+        # is not put in series with the device's). The Rate holds the expected arrivals t0 + k T
+        # (k: the sample's index since the first): a timeout for stale cycles and link loss, and the
+        # reference for lateness and the overrun count.
         rate = Rate(round(d.dt * 1e9), clock)
-        # Deadlines a third of a period after sample arrivals: the sample of a cycle is usually
-        # there when it starts, and the wait budget covers the jitter.
-        rate.t0 += rate.period // 3
-        wait_ns, slice_ns = round(o.wait * rate.period), int(MAX_SLEEP * 1e9)
+        period = rate.period
+        # t0 follows the earliest arrival seen (a sample read later was delayed on the way or by
+        # us), creeping later by 1/4096 of a period per cycle so a device clock up to ~240 ppm slower
+        # than ours is followed too.
+        creep = max(1, period >> 12)
+        wait_ns, slice_ns = round(o.wait * period), int(MAX_SLEEP * 1e9)
         end_ns = math.inf if o.duration == math.inf else o.duration * 1e9
         limit, pending, periodic = self._limit, self._pending, self.periodic
         loss_periods, status = sup.t.loss_periods, sup.status
@@ -580,37 +591,63 @@ class Controller:
         if core is not None:
             core.limit[:] = limit
         since_sample = 0
+        k0 = self._unwrap(pending[-1].seq) if pending else 0
+        absorb, recv, recv_all = self._absorb, link.recv, link.recv_all
         while True:
             if stop():
                 return ExitReason.STOPPED
-            if rate.k * rate.period > end_ns:
+            if rate.k * period > end_ns:
                 return ExitReason.DURATION
-            late = rate.wait(stop)
-            if late is None:
-                return ExitReason.STOPPED
-            start = rate.start
-            st.missed += rate.skipped
-            # read
-            for m in link.recv_all():
-                s = self._absorb(m)
+            # read: what has come; if no sample, wait for it until the expected arrival plus the
+            # wait budget, in slices between which stop() is asked
+            for m in recv_all():
+                s = absorb(m)
                 if s is not None:
                     pending.append(s)
             if not pending:
-                # The sample is late: wait for it within the cycle's budget, blocked in the
-                # kernel (a spinning wait would take the CPU the emulator needs on a small host).
-                deadline = rate.deadline
+                give_up = rate.t0 + rate.k * period + wait_ns
                 while True:
-                    left = wait_ns - (now() - deadline)
+                    t = now()
+                    left = give_up - t
                     if left <= 0:
                         break
-                    s = self._absorb(link.recv(min(left, slice_ns) * 1e-9))
+                    s = absorb(recv(min(left, slice_ns) * 1e-9))
                     if s is not None:
                         pending.append(s)
+                        for m in recv_all():  # and whatever came with it
+                            s = absorb(m)
+                            if s is not None:
+                                pending.append(s)
                         break
+                    if now() == t:  # a clock that does not move while the link waits (tests)
+                        clock.sleep_until(t + min(left, slice_ns))
                     if left > slice_ns and stop():
                         return ExitReason.STOPPED
-                st.waited += 1
-                start = now()  # compute time counts from the sample, not the wait
+                if pending:
+                    st.waited += 1
+            start = now()
+            rate.t0 += creep
+            rate.skipped = 0
+            late = 0
+            if pending:
+                # The newest sample sets the cycle; the valid ones before it were not answered: a
+                # missed period each, unless its cycle already ran without it (a stale cycle).
+                k_last, kn = self.k_last, self._unwrap(pending[-1].seq)
+                for i in range(len(pending) - 1):
+                    ki = self._unwrap(pending[i].seq)
+                    if (k_last is None or ki > k_last) and ki - k0 >= rate.k:
+                        rate.skipped += 1
+                if k_last is None or kn > k_last:  # (an old or repeated one does not move the cycle)
+                    rate.k = kn - k0
+                due = rate.t0 + rate.k * period
+                late = start - due
+                if late < 0:  # earlier than any before: the device's phase
+                    rate.t0 += late
+                    late = 0
+                # A cycle late by a period or more is not a miss by itself: nothing newer had come
+                # (the device or the link was late); an overrun of ours shows as samples superseded.
+                rate.missed += rate.skipped
+            st.missed += rate.skipped
             # update
             t_upd = now()
             v = None

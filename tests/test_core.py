@@ -137,11 +137,12 @@ def test_controller_update_is_the_same_in_both_cores(design):
     py = runtime.Controller(design, None, options=runtime.Options(core="python"))
     assert c._core is not None and py._core is None
     lim0 = float(design.clamp[0])
-    seq, n_over, n_gap = 0, 0, 0
+    seq, n_over, n_gap, peak = 0, 0, 0, 0.0
     for k in range(6000):
-        if k == 3000:
+        if k == 3000:  # below the commands seen so far (whatever the default gains): bursts now clamp
+            assert 0.0 < peak <= lim0
             for ctl in (c, py):
-                ctl._set_limit([0.04 * lim0] * design.n_outputs)  # 168 V: bursts now clamp
+                ctl._set_limit([0.3 * peak] * design.n_outputs)
         seq += 1 + (k % 500 == 250) * (1 + k % 3)  # a gap of 1..3 lost samples every 500
         n_gap += k % 500 == 250
         s = Sample(seq & 0xFFFF, seq * 200, _readings(rng, design, k))
@@ -149,6 +150,7 @@ def test_controller_update_is_the_same_in_both_cores(design):
         if k % 777 == 5:
             assert c.update(s) is None and py.update(s) is None  # repeated: ignored by both
         scale = max(1.0, np.abs(vp).max())
+        peak = max(peak, np.abs(vp).max())
         np.testing.assert_allclose(vc_, vp, rtol=1e-12, atol=1e-12 * scale)
         np.testing.assert_allclose(c.x, py.x, rtol=0, atol=1e-12 * np.abs(py.x).max())
         assert c.window == py.window
@@ -211,6 +213,17 @@ def _script(d, n, rng, handshake_at=None, hs=None, burst_from=None):
     return batches
 
 
+def _strong_design():
+    """The built-in rig at 5 kHz with the nominal sampled LQR gains (``gains = "discrete"``): strong
+    enough that the scripted bursts drive the command into the clamp (the model-robust default at
+    5 kHz controls mode 1 at a quarter authority and would not), which is what these tests compare."""
+    import dataclasses
+
+    rig = rigmod.load("steel-cantilever")
+    rig = dataclasses.replace(rig, observer_config=dataclasses.replace(rig.observer_config, gains="discrete"))
+    return rd.build(rig, 5000, check_truth=False)
+
+
 _SUPERVISOR_COMMAND = runtime.Supervisor.command  # unpatched, whatever a run patched before
 
 
@@ -241,7 +254,7 @@ def test_the_loop_sends_the_same_setpoints_in_both_cores(monkeypatch):
     follows it, so no setpoint exceeds it."""
     from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
 
-    d = rd.build(rigmod.load("steel-cantilever"), 5000, check_truth=False)
+    d = _strong_design()
     c0 = float(d.clamp[0])
     kinds = {"strain": InputKind.STRAIN, "displacement": InputKind.DISPLACEMENT}
     ins = tuple(InputChannel(kinds[k], f) for k, f in zip(d.meta["sensor_kinds"], d.meta["sensor_full_scale"]))
@@ -276,7 +289,7 @@ def test_the_guards_and_nan_act_alike_in_both_cores(monkeypatch, readings):
     the run ends in 0 V. NaN readings from cycle 800 on, with the guards off (else the ADC guard
     stops the run first): every command is NaN, sent as 0 V and counted as clamped, and reaches the supervisor as a
     clamped command of peak 0 V (abs(NaN) > peak is false), alike."""
-    d = rd.build(rigmod.load("steel-cantilever"), 5000, check_truth=False)
+    d = _strong_design()
     out = {}
     for which in ("c", "python"):
         b = _script(d, 3000, np.random.default_rng(5), burst_from=800)
@@ -295,7 +308,7 @@ def test_the_guards_and_nan_act_alike_in_both_cores(monkeypatch, readings):
         assert rc == rp and rc in runtime.FAULTS and 800 < len(spc) < 1500, (rc, len(spc))
     else:
         assert rc == rp == runtime.ExitReason.DURATION
-        assert cc.stats.clamped == cp.stats.clamped >= 3000 - 800 - 10
+        assert cc.stats.clamped == cp.stats.clamped >= len(spc) - 800 - 10
         assert all(v == 0.0 for s in spc[810:] for v in s) and all(p == 0.0 and o for p, o in sc[810:])
 
 

@@ -37,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--realtime", action="store_true", help="ask for SCHED_FIFO and locked memory")
     p.add_argument("--cpu", type=argtypes.count(0, 4095), default=None, help="pin the loop to this CPU")
     p.add_argument("--spin-us", type=argtypes.number(0.0, 1e5, unit="us"), default=60.0, metavar="US",
-                   help="spin this long before each deadline instead of sleeping (default 60)")
+                   help="spin this long before a timed wait (default 60; the loop itself wakes on the sample)")
     p.add_argument("--core", choices=("auto", "c", "python"), default="auto",
                    help="where observer, law and clamp run: the compiled core (c), numpy (python), or auto "
                         "(c when the install built it); the summary's `core` says which ran")
