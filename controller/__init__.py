@@ -1,2 +1,3 @@
-"""The controller: MIMSC design, modal observer, offline simulation, placement, the
-fixed-rate runtime loop, rerun logging and the ``piezohil`` command line."""
+"""The controller: the MIMSC method (``controller.method``), the fixed-rate runtime
+(``controller.runtime``), commissioning a bench (``controller.commission``) and the
+``piezohil`` command line."""

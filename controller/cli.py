@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         # if their modules were loaded, so a bench deployment (`control design.npz`) never imports
         # the FE model just to catch them.
         user = [UsageError, DesignFileError]
-        for module, name in (("plant_emulator.rig", "RigError"), ("controller.laws", "DesignError")):
+        for module, name in (("plant_emulator.model.rig", "RigError"), ("controller.method.laws", "DesignError")):
             if module in sys.modules:
                 user.append(getattr(sys.modules[module], name))
         if not isinstance(exc, tuple(user)):

@@ -26,7 +26,7 @@ _SHORT = {InputKind.STRAIN: "strain", InputKind.DISPLACEMENT: "disp"}
 _VFRAME = ('"StandardCAN","ExtendedCAN","reserved","J1939PG","reserved","reserved","reserved",'
            '"reserved","reserved","reserved","reserved","reserved","reserved","reserved",'
            '"StandardCAN_FD","ExtendedCAN_FD"')
-CONTROLLER_HEARTBEAT_MS = 100  #: = controller.runtime.HEARTBEAT_PERIOD (README: 10 Hz)
+CONTROLLER_HEARTBEAT_MS = 100  #: = controller.runtime.loop.HEARTBEAT_PERIOD (README: 10 Hz)
 
 
 def default_handshake(n_out: int = 8, n_in: int = 8, output_fs: float = DEFAULT_OUTPUT_FS,

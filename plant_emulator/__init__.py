@@ -1,2 +1,3 @@
-"""The plant: materials, the piezo-beam finite-element model, modal analysis, rig files,
-exact discretisation and the emulator process that serves a link."""
+"""The plant: its model (``plant_emulator.model``: materials, the piezo-beam finite elements,
+modal analysis, discretisation, sensors, rig files), and the emulator process that runs it on
+the far side of a link (amplifier, safety, excitation, the loop kernel both processes share)."""

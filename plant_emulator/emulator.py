@@ -34,13 +34,15 @@ import numpy as np
 from firmware_protocol.messages import (COMM_BAD_FRAMES, COMM_WINDOW, PROTOCOL_VERSION, Command, CommandCode, Fault,
                                         Setpoint, State, Status)
 
-from . import excitation as exmod, truth as truthmod
-from .amplifier import Amplifier
-from .realtime import ExitReason, Histogram, MonotonicClock, Rate, frozen_gc, timer_slack
-from .rig import EmulatorConfig, Rig
-from .safety import Safety
-from .wire import describe as describe_amplifier
-from .sensors import SensorBank
+from plant_emulator import excitation as exmod
+
+from plant_emulator.model import truth as truthmod
+from plant_emulator.amplifier import Amplifier
+from plant_emulator.realtime import ExitReason, Histogram, MonotonicClock, Rate, frozen_gc, timer_slack
+from plant_emulator.model.rig import EmulatorConfig, Rig
+from plant_emulator.safety import Safety
+from plant_emulator.wire import describe as describe_amplifier
+from plant_emulator.model.sensors import SensorBank
 
 HANDSHAKE_REPEAT = 0.05  #: s between handshakes until the controller is heard (README: 20 Hz)
 MAX_STEPPED_SKIP = 5000  #: skipped steps computed one by one while a load is active
@@ -398,7 +400,7 @@ def serve(emu: Emulator, link, duration: float = math.inf, stop=lambda: False, c
         except LinkClosed:
             reason = ExitReason.LINK_CLOSED
         finally:
-            safety.shutdown()
+            safety.safe_stop()
             emu.amplifier.zero()
             if reason != ExitReason.LINK_CLOSED:
                 try:

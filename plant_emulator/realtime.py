@@ -1,4 +1,4 @@
-"""The fixed-rate loop kernel, shared by the controller (``controller.runtime``) and the emulator
+"""The fixed-rate loop kernel, shared by the controller (``controller.runtime.loop``) and the emulator
 (``plant_emulator.emulator.serve``): deadlines on an injectable monotonic clock, sleep-then-spin,
 the overrun policy (skip and count, never burst), microsecond histograms, a frozen-gc context,
 real-time set-up, the exit reasons, and the small guard policies the supervision is built from.

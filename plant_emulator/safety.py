@@ -159,7 +159,7 @@ class Safety:
         self.state = FAULT
         self._safe()
 
-    def shutdown(self) -> None:
+    def safe_stop(self) -> None:
         """The emulator is stopping: outputs to 0 V, ARMED -> IDLE (faults stay reported)."""
         if self.state == ARMED:
             self.state = IDLE

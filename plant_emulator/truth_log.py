@@ -37,7 +37,7 @@ ENTITIES = ["/plant/deflection_um", "/plant/modal/q", "/plant/modal/qdot", "/pla
             "/plant/excitation/force_n", "/plant/safety/state"]
 
 
-#: matplotlib's tab10, the controller's mode colours (controller.rerun_log.mode_colours)
+#: matplotlib's tab10, the controller's mode colours (controller.runtime.rerun_log.mode_colours)
 TAB10 = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75],
          [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]
 
@@ -110,7 +110,7 @@ class TruthLog:
                                                       visible_series=[k in shown for k in range(1, nodes + 1)],
                                                       aggregation_policy="MinMax"),
                static=True, recording=rec)
-        # Mode k's colour as the controller's estimate, lighter (see controller.rerun_log).
+        # Mode k's colour as the controller's estimate, lighter (see controller.runtime.rerun_log).
         light = [[(c + 2 * 255) // 3 for c in TAB10[k % 10]] for k in range(self.n_log)]
         rr.log("/plant/modal/q", rr.SeriesLines(names=[f"q{k} true" for k in range(1, self.n_log + 1)],
                                                 aggregation_policy="MinMax", colors=light), static=True, recording=rec)
@@ -198,7 +198,7 @@ class TruthLog:
                             recording=self.rec)
         self._last_t, self._last_state = float(t[-1]), float(state[-1])
 
-    def stop(self) -> dict:
+    def close(self) -> dict:
         """Send what is left, flush the sink; returns what was logged."""
         self._stop.set()
         if self._thread.is_alive():

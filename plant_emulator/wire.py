@@ -80,15 +80,15 @@ def sensor_name(s) -> str:
 
 def describe(rig, rate: float = 0.0, config=None, beam=None) -> AmplifierSpec:
     """The amplifier of ``rig`` sampling at ``rate`` [Hz] (0: ``[emulator] rate``, else the control
-    rate); ``beam``: the rig's built :class:`~plant_emulator.beam.BeamModel` when the caller has one
+    rate); ``beam``: the rig's built :class:`~plant_emulator.model.beam.BeamModel` when the caller has one
     (else it is built here). ValueError on a rate, watchdog or full scale the wire cannot carry."""
-    from .beam import build as build_beam, voltage_clamp
+    from plant_emulator.model.beam import build as build_beam, voltage_clamp
 
     cfg = config or rig.emulator_config
     rate = rate or cfg.rate or rig.control.rate
     if not (rate > 0 and float(rate).is_integer() and rate <= 65535):
         raise ValueError(f"the amplifier's rate must be a whole number of Hz in 1..65535, got {rate}")
-    clamp = tuple(float(v) for v in voltage_clamp((beam or build_beam(rig.beam)).voltage_limits, rig.limits.voltage))
+    clamp = tuple(float(v) for v in voltage_clamp((beam or build_beam(rig.beam)).material_clamp, rig.limits.voltage))
     fs = cfg.output_full_scale
     out_fs = tuple(_f32(fs if fs > 0 else 1.25 * c) for c in clamp)
     for c, f in zip(clamp, out_fs):

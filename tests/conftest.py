@@ -33,7 +33,7 @@ def loop_core(request):
     """The runtime's update core (``control --core``), for the safety tests that must hold for
     both: the compiled one (skipped, with the reason, where the install did not build it) and numpy."""
     if request.param == "c":
-        from controller import core
+        from controller.runtime import core
 
         if core.BACKEND != "c":
             pytest.skip(core.BACKEND)

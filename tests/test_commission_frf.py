@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from controller import frf as frfmod
-from controller.modal_model import ModalModel
-from controller.sweep_signals import MAX_CLAMP_FRACTION, Plan
+from controller.commission import frf as frfmod
+from plant_emulator.model.modal_model import ModalModel
+from controller.commission.sweep_signals import MAX_CLAMP_FRACTION, Plan
 
 DT = 2e-4  # 5 kHz, the built-in rigs' loop rate
 
@@ -156,9 +156,9 @@ def test_known_force_psd_is_the_emulators_random_force():
 
 def test_modal_model_discretisation_is_the_matrix_exponential():
     """The closed-form ZOH the reference responses above are built on equals the matrix
-    exponential of the continuous modal model (scipy's expm, plant_emulator.discretize.zoh), for
+    exponential of the continuous modal model (scipy's expm, plant_emulator.model.discretize.zoh), for
     three damped modes and two actuators at the loop's step: an independent check, to 1e-12."""
-    from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+    from plant_emulator.model.discretize import modal_input_matrix, modal_state_matrix, zoh
 
     w = 2 * np.pi * np.array([150.0, 800.0, 1700.0])
     zeta = np.array([0.003, 0.01, 0.05])

@@ -44,8 +44,8 @@ class Emulator:
 
 
 def truth_model(plant):
-    from controller.modal_model import from_truth
-    from plant_emulator import rig as rigmod, truth as truthmod
+    from plant_emulator.model.modal_model import from_truth
+    from plant_emulator.model import rig as rigmod, truth as truthmod
 
     r = rigmod.load(plant)
     return from_truth(truthmod.build(r), r, {"kind": "truth"})
@@ -63,7 +63,7 @@ def sampled_poles(tm, rate: float) -> tuple[np.ndarray, np.ndarray]:
 @pytest.fixture(scope="module")
 def commissioned(tmp_path_factory):
     out = tmp_path_factory.mktemp("commission")
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     plant = out / "mismatched.toml"
     plant.write_text((Path(rigmod.__file__).parent / "rigs" / f"{RIG}.toml").read_text() + MISMATCH)
@@ -153,7 +153,7 @@ def test_identify_refuses_another_rig_and_a_noisy_sweep(commissioned, tmp_path):
 
 @pytest.fixture(scope="module")
 def designs(commissioned, tmp_path_factory):
-    from controller.design_file import RuntimeDesign
+    from controller.runtime.design_file import RuntimeDesign
 
     out = tmp_path_factory.mktemp("designs")
     for name, extra in (("fe", []), ("id", ["--model", commissioned["out"] / "model.npz"])):
@@ -189,7 +189,7 @@ def judge(a: dict) -> None:
 
 def damped_matched_rig(tmp_path) -> Path:
     """The FE plant (the rig as modelled) with the mismatched plant's damping only."""
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     path = tmp_path / "matched-damped.toml"
     path.write_text((Path(rigmod.__file__).parent / "rigs" / f"{RIG}.toml").read_text()
@@ -201,8 +201,8 @@ def test_identified_design_restores_the_loop_exactly(commissioned, designs, tmp_
     """On an ideal host: exact ZOH simulation of each plant with the runtime's observer and law
     (measured: FE design 6.3x on its plant, 3.6x with zeta 0.003, 2.7x on the mismatched plant;
     identified design 5.1-5.7x there, controlled tip RMS 1.2-1.3 um against 1.7 um matched)."""
-    from controller.impulse_check import simulate_attenuation
-    from plant_emulator import rig as rigmod, truth as truthmod
+    from controller.commission.impulse_check import simulate_attenuation
+    from plant_emulator.model import rig as rigmod, truth as truthmod
 
     _, d = designs
     plants = {"mismatched": truthmod.build(rigmod.load(commissioned["plant"])),
@@ -220,7 +220,7 @@ def test_identified_design_restores_the_loop_over_the_link(commissioned, designs
     setpoints late, which slows every loop and made the FE loop saturate on its own plant at a load
     of 13 on 2 cores, and once put the identified design's controlled RMS 8 % above the FE design's
     with 23-31 % of the steps skipped). Every run, loaded or not, ends as planned, within the clamp."""
-    from controller.impulse_check import impulse_attenuation
+    from controller.commission.impulse_check import impulse_attenuation
     from firmware_protocol.links import open_link
 
     paths, d = designs

@@ -18,8 +18,8 @@ MIS = dict(refine=10, mass_matrix="consistent", damping=(0.003,), stiffness_erro
 
 @pytest.fixture(scope="module")
 def fe_design():
-    from controller import robustness, runtime_design as rd
-    from plant_emulator import rig as rigmod
+    from controller.method import robustness, runtime_design as rd
+    from plant_emulator.model import rig as rigmod
 
     d = rd.build(rigmod.load(RIG))
     d.meta["robustness"] = robustness.analyse(d)
@@ -28,9 +28,9 @@ def fe_design():
 
 @pytest.fixture(scope="module")
 def truth():
-    from controller.modal_model import from_truth
-    from plant_emulator import rig as rigmod, truth as truthmod
-    from plant_emulator.rig import EmulatorConfig
+    from plant_emulator.model.modal_model import from_truth
+    from plant_emulator.model import rig as rigmod, truth as truthmod
+    from plant_emulator.model.rig import EmulatorConfig
 
     r = rigmod.load(RIG)
     return from_truth(truthmod.build(r, EmulatorConfig(**MIS)), r, {"kind": "truth"})
@@ -40,10 +40,10 @@ def simulated_sweep(truth, d, loss: float, seed: int = 0, late: float = 0.0):
     """A sweep record as `piezohil sweep` writes it, from an exact ZOH simulation of ``truth``, with
     a fraction ``loss`` of the samples lost (the emulator skipped those steps, holding the voltage)
     and the rig's sensor noise."""
-    from controller import frf as frfmod
+    from controller.commission import frf as frfmod
     from controller.commands import sweep as swc
-    from controller.identify import Sweep
-    from controller.sweep import held_voltages
+    from controller.commission.identify import Sweep
+    from controller.commission.sweep import held_voltages
 
     args = argparse.Namespace(band=None, level=None, duration=12.0, period=2.0, settle=2.0, signal="multisine", seed=0)
     plan = swc.make_plan(args, d)
@@ -75,9 +75,9 @@ def test_identify_a_simulated_sweep(truth, fe_design, loss):
     """Exact data (ZOH simulation of the 60-mode truth model, the rig's sensor noise), 0 or 30 % of the
     samples lost: the three modes below the Nyquist frequency to 1e-4 in frequency and 2 % in damping
     (measured 7e-5 and 0.3 %), nothing else."""
-    from controller.identify import identify
-    from controller.modal_model import fe_model
-    from plant_emulator import rig as rigmod
+    from controller.commission.identify import identify
+    from plant_emulator.model.modal_model import fe_model
+    from plant_emulator.model import rig as rigmod
 
     model, rep = identify(simulated_sweep(truth, fe_design, loss), None, fe_model(rigmod.load(RIG)))
     assert model.n_modes == 3, rep
@@ -95,10 +95,10 @@ def test_identify_sees_late_setpoints(truth, fe_design):
     """Half the setpoints applied a sample late (a loaded host) while the record says they were on
     time: the identification estimates that share (0.5 +- 0.05) and gives the modal gains C Bv to
     15 % (the plain projection gave mode 3 at 0.2 of its gain, and flipped its sign at 0.7 late)."""
-    from controller.identify import identify
-    from controller.modal_model import fe_model
-    from controller import sweep as swmod
-    from plant_emulator import rig as rigmod
+    from controller.commission.identify import identify
+    from plant_emulator.model.modal_model import fe_model
+    from controller.commission import sweep as swmod
+    from plant_emulator.model import rig as rigmod
 
     sw = simulated_sweep(truth, fe_design, 0.3, late=0.5)
     model, rep = identify(sw, None, fe_model(rigmod.load(RIG)))
@@ -117,11 +117,11 @@ def test_identify_two_actuators_driven_in_turn():
     (damping 0.003 x 8541 / 1459 = 0.0176 as the sampled loop sees it), every mode's 4 x 2 gain
     matrix nearly rank one (a real normal mode: > 0.95 of its energy in the first singular value),
     and a stable design from the model."""
-    from controller import runtime_design as rd
-    from controller.identify import identify
-    from controller.modal_model import fe_model, from_truth
-    from plant_emulator import rig as rigmod, truth as truthmod
-    from plant_emulator.rig import EmulatorConfig
+    from controller.method import runtime_design as rd
+    from controller.commission.identify import identify
+    from plant_emulator.model.modal_model import fe_model, from_truth
+    from plant_emulator.model import rig as rigmod, truth as truthmod
+    from plant_emulator.model.rig import EmulatorConfig
 
     r = rigmod.load("steel-cantilever-two")
     d = rd.build(r)
@@ -138,9 +138,9 @@ def test_identify_two_actuators_driven_in_turn():
 
 def test_design_from_a_model_equals_the_fe_design_for_the_fe_model(fe_design):
     """build(model=fe_model(rig)) is the FE design, array for array."""
-    from controller import runtime_design as rd
-    from controller.modal_model import fe_model
-    from plant_emulator import rig as rigmod
+    from controller.method import runtime_design as rd
+    from plant_emulator.model.modal_model import fe_model
+    from plant_emulator.model import rig as rigmod
 
     r = rigmod.load(RIG)
     d2 = rd.build(r, model=fe_model(r))
@@ -150,7 +150,7 @@ def test_design_from_a_model_equals_the_fe_design_for_the_fe_model(fe_design):
 
 
 def test_modal_model_file_round_trip_and_refusals(truth, tmp_path):
-    from controller.modal_model import ModalModel, ModelFileError
+    from plant_emulator.model.modal_model import ModalModel, ModelFileError
 
     m = truth.truncated(3)
     m.save(tmp_path / "m.npz")
@@ -168,9 +168,9 @@ def test_modal_model_file_round_trip_and_refusals(truth, tmp_path):
 
 def test_robustness_reads_back_the_design_model(fe_design):
     """The robustness grid's plant is the design's own model, read back from the arrays."""
-    from controller import robustness
-    from controller.modal_model import fe_model
-    from plant_emulator import rig as rigmod
+    from controller.method import robustness
+    from plant_emulator.model.modal_model import fe_model
+    from plant_emulator.model import rig as rigmod
 
     omega, zeta, Bv, Cu = robustness.design_plant(fe_design)
     fe = fe_model(rigmod.load(RIG))
@@ -184,7 +184,7 @@ def test_robustness_ranges(fe_design):
     reversing an actuator's sign destabilises the loop; the ranges bracket 1. (Before issue 16 a
     20 % stiffer beam broke the design; the model-robust default holds over the whole grid,
     x0.8..x1.2 in frequency and x0.25..x3 in gain, so that assertion went.)"""
-    from controller import robustness
+    from controller.method import robustness
 
     rob = fe_design.meta["robustness"]
     assert rob["freq_range"][0] <= 1.0 <= rob["freq_range"][1]
@@ -204,9 +204,9 @@ def test_robustness_ranges(fe_design):
 
 
 def test_control_check_against_a_measured_model(fe_design, truth):
-    from controller import robustness
-    from controller.modal_model import fe_model
-    from plant_emulator import rig as rigmod
+    from controller.method import robustness
+    from plant_emulator.model.modal_model import fe_model
+    from plant_emulator.model import rig as rigmod
 
     fe = fe_model(rigmod.load(RIG))
     plant = robustness.design_plant(fe_design)

@@ -1,4 +1,4 @@
-"""The compiled update step (controller/_core.c) against its numpy reference, which is the
+"""The compiled update step (controller/runtime/_core.c) against its numpy reference, which is the
 runtime's own arithmetic (issue 16): same state, voltages and clamp verdicts on the real designs,
 NaN and out-of-range commands handled as runtime.clamp does, and the backend reported."""
 from __future__ import annotations
@@ -6,9 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller import core, runtime, runtime_design as rd
+from controller.runtime import core, loop as runtime
+
+from controller.method import runtime_design as rd
 from firmware_protocol.messages import Sample
-from plant_emulator import rig as rigmod
+from plant_emulator.model import rig as rigmod
 
 needs_c = pytest.mark.skipif(core.BACKEND != "c", reason=core.BACKEND)
 
@@ -80,7 +82,7 @@ def test_c_core_clamps_nan_and_overrange_like_runtime_clamp(design):
 @needs_c
 def test_c_core_refuses_bad_arrays(design):
     c = core.UpdateCore(design, use_c=True)
-    from controller import _core
+    from controller.runtime import _core
 
     with pytest.raises(ValueError, match="inconsistent shapes"):
         _core.step(c.M, c.z[:-1], c.K[0], c.limit, c.v_raw, c.v_out)
@@ -119,7 +121,7 @@ def test_controller_cores_are_reported_and_chosen():
 def test_core_c_refused_when_not_built(monkeypatch):
     """``--core c`` on an install without the compiled core: an error naming why, not a fallback."""
     d = rd.build(rigmod.load("steel-cantilever"), 5000, check_truth=False)
-    monkeypatch.setattr(core, "BACKEND", "python (compiled core not available: No module named 'controller._core')")
+    monkeypatch.setattr(core, "BACKEND", "python (compiled core not available: No module named 'controller.runtime._core')")
     with pytest.raises(runtime.ControlError, match="core 'c' asked for, but compiled core not available: No module"):
         runtime.Controller(d, None, options=runtime.Options(core="c"))
     assert runtime.Controller(d, None).core.startswith("python (compiled core not available")

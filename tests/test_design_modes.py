@@ -10,8 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from controller import gains, offline, runtime_design as rd, stability
-from plant_emulator import rig as rigmod, truth as truthmod
+from controller.method import gains, offline, runtime_design as rd, stability
+from plant_emulator.model import rig as rigmod, truth as truthmod
 
 BUILTIN = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
 MISMATCH = """

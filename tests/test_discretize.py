@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
+from plant_emulator.model.discretize import modal_input_matrix, modal_state_matrix, zoh
 
 
 @pytest.mark.parametrize("zeta", [0.0, 0.02, 0.3])

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from firmware_protocol.messages import CommandCode
-from plant_emulator import rig as rigmod
+from plant_emulator.model import rig as rigmod
 from plant_emulator.emulator import Emulator, Options
 
 

@@ -5,7 +5,7 @@ import json
 import re
 import subprocess
 
-from controller.rrd_read import rerun_cli
+from controller.runtime.rrd_read import rerun_cli
 
 
 def test_rrd_holds_every_step_of_the_ground_truth(tmp_path, cli):
@@ -32,7 +32,7 @@ def test_rrd_holds_every_step_of_the_ground_truth(tmp_path, cli):
     assert all(n == summary["steps"] for n in rows.values()), (rows, summary["steps"])
     # Read back in Python: full rate, gaps marked where the loop skipped steps, the safety state as
     # a state timeline (IDLE throughout: no controller armed it).
-    from controller.rrd_read import read
+    from controller.runtime.rrd_read import read
 
     series, events = read(rrd)
     y = series["/plant/deflection_um"]

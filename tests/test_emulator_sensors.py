@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant_emulator import rig as rigmod, truth as truthmod
-from plant_emulator.composite import CompositeSection
-from plant_emulator.rig import Sensor
-from plant_emulator.sensors import ADC, SensorBank
+from plant_emulator.model import rig as rigmod, truth as truthmod
+from plant_emulator.model.composite import CompositeSection
+from plant_emulator.model.rig import Sensor
+from plant_emulator.model.sensors import ADC, SensorBank
 
 ALL_STRAIN = tuple(Sensor("strain", element=e, surface=s) for e in (1, 2, 3) for s in ("bottom", "top"))
 TIP = Sensor("displacement", node=4)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from plant_emulator import rig as rigmod, truth as truthmod
+from plant_emulator.model import rig as rigmod, truth as truthmod
 from plant_emulator.excitation import Impulse
 
 

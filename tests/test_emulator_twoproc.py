@@ -16,7 +16,7 @@ import pytest
 
 from firmware_protocol.links import open_link
 from firmware_protocol.messages import Command, CommandCode, Handshake, InputKind, Sample, Setpoint, State, Status
-from plant_emulator import rig as rigmod, truth as truthmod
+from plant_emulator.model import rig as rigmod, truth as truthmod
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",

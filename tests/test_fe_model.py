@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from plant_emulator import beam as bm, modal
-from plant_emulator.composite import CompositeSection, Section
-from plant_emulator.materials import ALUMINIUM, PZT, STEEL, KYNAR, G1278
+from plant_emulator.model import beam as bm, modal
+from plant_emulator.model.composite import CompositeSection, Section
+from plant_emulator.model.materials import ALUMINIUM, PZT, STEEL, KYNAR, G1278
 
 from beam_reference import cantilever_frequencies
 

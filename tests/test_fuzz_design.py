@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.errors import DesignFileError
-from controller.runtime_design import RuntimeDesign, build
-from plant_emulator import rig as rigmod
+from controller.method.runtime_design import RuntimeDesign, build
+from plant_emulator.model import rig as rigmod
 
 ROOT = Path(__file__).resolve().parents[1]
 ARRAYS = ("A", "B", "C", "L", "K", "clamp")

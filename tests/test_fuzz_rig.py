@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from plant_emulator import rig as rigmod
+from plant_emulator.model import rig as rigmod
 
 ROOT = Path(__file__).resolve().parents[1]
 RIGS = sorted(rigmod.builtin_names())

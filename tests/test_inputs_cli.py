@@ -235,7 +235,7 @@ def test_stale_pty_gets_one_line(tmp_path):
 
 # ------------------------------------------------------------------------------------------ CLI habits
 def test_rig_list_json_and_toml_export_round_trip(tmp_path):
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     proc = run_cli("rig", "--list", "--json")
     assert proc.returncode == 0, proc.stderr

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator import modal, rig as rigmod
-from plant_emulator.beam import Support, build
-from plant_emulator.materials import ALUMINIUM, STEEL
+from plant_emulator.model import modal, rig as rigmod
+from plant_emulator.model.beam import Support, build
+from plant_emulator.model.materials import ALUMINIUM, STEEL
 
 from beam_reference import cantilever_frequencies
 

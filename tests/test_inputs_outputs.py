@@ -86,7 +86,7 @@ def test_spawn_viewer_without_a_display_writes_a_file(tmp_path, emulator):
     s = json.loads(proc.stdout)
     path = s["log"]["sink"]
     assert path.endswith(".rrd") and os.path.getsize(path) > 10_000
-    from controller.rrd_read import rerun_cli
+    from controller.runtime.rrd_read import rerun_cli
 
     v = subprocess.run([*rerun_cli(), "rrd", "verify", path], capture_output=True, text=True, timeout=60)
     assert v.returncode == 0, v.stderr

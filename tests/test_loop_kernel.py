@@ -183,8 +183,8 @@ def test_exit_reasons_are_strings_and_say_if_they_are_faults():
 
 @pytest.fixture(scope="module")
 def design():
-    from controller import runtime_design as rd
-    from plant_emulator import rig as rigmod
+    from controller.method import runtime_design as rd
+    from plant_emulator.model import rig as rigmod
 
     return rd.build(rigmod.load("steel-cantilever"))
 
@@ -193,7 +193,7 @@ def test_thresholds_follow_the_design(design):
     """The slowest period comes from the design's A (the first mode, 137.7 Hz on the built-in
     cantilever at 5 kHz: 37 samples), the windows are whole numbers of it, the growth floor 5 %
     of the clamp, the overrun limit 2/3 (the design tolerates two late samples)."""
-    from controller.supervision import Thresholds, slowest_period
+    from controller.runtime.supervision import Thresholds, slowest_period
 
     f1 = design.meta["frequencies_hz"][0]
     assert slowest_period(design.A, design.dt) == pytest.approx(1 / f1, rel=1e-6)
@@ -205,8 +205,8 @@ def test_thresholds_follow_the_design(design):
     assert t.overrun_fraction == pytest.approx(2 / 3) and t.overrun_block == 5000
     assert t.status_timeout_s == pytest.approx(0.2) and t.loss_periods == 1000
     # another rate, another design: the numbers move with it
-    from controller import runtime_design as rd
-    from plant_emulator import rig as rigmod
+    from controller.method import runtime_design as rd
+    from plant_emulator.model import rig as rigmod
 
     d2 = rd.build(rigmod.load("steel-cantilever"), 2000)
     t2 = Thresholds.derive(d2, list(d2.clamp))
@@ -217,7 +217,7 @@ def test_thresholds_follow_the_design(design):
 def test_a_delay_state_does_not_count_as_the_slowest_mode():
     """A design whose state carries pure delays (eigenvalues at 0) or integrators (at 1): only
     oscillatory eigenvalues set the period."""
-    from controller.supervision import slowest_period
+    from controller.runtime.supervision import slowest_period
 
     dt = 1e-4
     w = 2 * np.pi * 50
@@ -229,7 +229,7 @@ def test_a_delay_state_does_not_count_as_the_slowest_mode():
 
 
 def test_supervisor_guards_in_order(design):
-    from controller.supervision import Supervisor
+    from controller.runtime.supervision import Supervisor
 
     s = Supervisor(design, list(design.clamp))
     n = s.t.window_cycles
@@ -259,7 +259,7 @@ def test_the_law_is_pluggable(design):
     """``Controller(..., law=obj)``: the loop calls ``obj(k, x)`` per sample with the index of the
     sample from which the voltage is held and the observer's prediction for it (what
     ``piezohil sweep`` uses to drive an excitation under the same supervision)."""
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol.messages import Sample
 
     calls = []
@@ -286,7 +286,7 @@ def test_the_law_is_pluggable(design):
 
 
 def test_effective_clamp_is_the_smaller_limit(design):
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel
 
     c = float(design.clamp[0])
@@ -326,7 +326,7 @@ class _FakeLink:
 def test_a_beam_beyond_the_sensors_range_is_not_armed(design):
     """Samples at full scale before arming (a beam still ringing after a diverged run): the run
     ends adc_saturated, a fault, with 0 V + DISARM sent and never ARM."""
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol.messages import Command, CommandCode, Sample
 
     fs = design.meta["sensor_full_scale"]
@@ -339,7 +339,7 @@ def test_a_beam_beyond_the_sensors_range_is_not_armed(design):
 
 
 def test_a_stop_before_arming_never_arms(design):
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol.messages import Command, CommandCode
 
     link = _FakeLink([])
@@ -384,8 +384,8 @@ import types  # noqa: E402
 def _run_scripted(design, arrivals, loss_periods=50, slow_at=None, slow_ns=0):
     """The loop alone (no arming) on scripted sample arrivals, the law taking ``slow_ns`` of the
     clock for sample ``slow_at``; the controller, its reason and the setpoints sent."""
-    from controller import runtime
-    from controller.supervision import Supervisor
+    from controller.runtime import loop as runtime
+    from controller.runtime.supervision import Supervisor
     from firmware_protocol.messages import Setpoint
 
     clock = FakeClock(arrivals[0][0])

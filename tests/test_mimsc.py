@@ -6,11 +6,11 @@ import pytest
 import scipy.linalg
 from hypothesis import given, settings, strategies as st, HealthCheck
 
-from controller import gains, indices, laws, offline, placement, stability
-from controller.simulation import Load, Member, simulate, control_step
-from plant_emulator import beam as bm, modal, rig as rigmod
-from plant_emulator.discretize import modal_input_matrix, modal_state_matrix, zoh
-from plant_emulator.materials import PZT, STEEL, ALUMINIUM, G1278, KYNAR
+from controller.method import gains, indices, laws, offline, placement, stability
+from controller.method.simulation import Load, Member, simulate, control_step
+from plant_emulator.model import beam as bm, modal, rig as rigmod
+from plant_emulator.model.discretize import modal_input_matrix, modal_state_matrix, zoh
+from plant_emulator.model.materials import PZT, STEEL, ALUMINIUM, G1278, KYNAR
 
 W, T, L = 0.0125, 0.0021, 0.15
 
@@ -190,7 +190,7 @@ def test_clamp_is_never_exceeded(t1, mat, host, element, R, amp, law):
     except laws.DesignError:
         return
     res = simulate([Member(p, lw, Load("impulse", 4, amp, 1e-3))], control_step(p.omega.max()), 0.01)[0]
-    lim = model.voltage_limits[0]
+    lim = model.material_clamp[0]
     assert np.max(np.abs(res.v)) <= lim * (1 + 1e-12)
     assert np.max(np.abs(res.F)) <= lim * model.moment_per_volt[0] * (1 + 1e-12)
 
@@ -274,7 +274,7 @@ def test_place_cli_json(cli):
 def test_study_tables_follow_the_papers_location_trend(tmp_path):
     """Table 4's trend (element 1 best on all three indices, then 3 or 2) holds in our model;
     the figures are off in this test (the study command draws them)."""
-    from controller import study
+    from controller.method import study
 
     st = study.Study(None, figures=False)
     t = st.location(False)

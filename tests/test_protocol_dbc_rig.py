@@ -25,7 +25,7 @@ from cobs import cobs
 
 from firmware_protocol.dbc import generate_dbc
 from firmware_protocol.messages import PROTOCOL_VERSION
-from plant_emulator import rig as rigmod, truth as truthmod
+from plant_emulator.model import rig as rigmod, truth as truthmod
 from plant_emulator.wire import describe
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ import pytest
 from firmware_protocol.counters import Counters
 from firmware_protocol.messages import (PROTOCOL_VERSION, CommandCode, Fault, Handshake, OutputChannel, Setpoint,
                                         State, Status)
-from plant_emulator import rig as rigmod
+from plant_emulator.model import rig as rigmod
 from plant_emulator.emulator import Emulator, Options
 from plant_emulator.safety import ESTOP_RELEASE_KEY, Safety
 
@@ -83,7 +83,7 @@ def test_a_controller_of_another_version_faults_protocol(damped_rig):
 
 
 def test_controller_refuses_an_amplifier_of_another_version_by_name():
-    from controller.runtime import check_handshake
+    from controller.runtime.loop import check_handshake
 
     class D:  # only what check_handshake reads
         n_outputs, n_inputs, dt = 1, 0, 2e-4
@@ -202,7 +202,7 @@ def test_cli_amp_and_control_on_a_faulted_amplifier(damped_rig, cli, tmp_path):
 
 def test_mirrored_constants_agree():
     """safety.py and emulator.py take the wire constants from firmware_protocol; heartbeat = DBC."""
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol import capacity, dbc, layout, messages
     from plant_emulator import emulator, safety
 

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from plant_emulator import rig as rigmod
+from plant_emulator.model import rig as rigmod
 
 GOOD = """
 [beam]

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from plant_emulator import rig as rigmod
-from plant_emulator.rig import RigError
-from plant_emulator.rig_schema import REQUIRED
+from plant_emulator.model import rig as rigmod
+from plant_emulator.model.rig import RigError
+from plant_emulator.model.rig_schema import REQUIRED
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -142,7 +142,7 @@ def test_tables_are_held_once_validated():
 
 def test_beam_tables_match_the_beam_dataclasses():
     """The beam's tables build beam.py's dataclasses from their specs by name: the two lists agree."""
-    from plant_emulator import beam, materials
+    from plant_emulator.model import beam, materials
 
     names = lambda cls: [f.name for f in dataclasses.fields(cls)]  # noqa: E731
     assert list(rigmod.SEGMENT_FIELDS) == names(beam.Segment)

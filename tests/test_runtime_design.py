@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller import gains, runtime, runtime_design as rd
+from controller.method import gains, runtime_design as rd
+
+from controller.runtime import loop as runtime
 from controller.errors import DesignFileError
 from firmware_protocol.messages import Handshake, InputChannel, InputKind, OutputChannel, Sample
-from plant_emulator import rig as rigmod, truth as truthmod
-from plant_emulator.rig import EmulatorConfig
-from plant_emulator.sensors import output_matrix
+from plant_emulator.model import rig as rigmod, truth as truthmod
+from plant_emulator.model.rig import EmulatorConfig
+from plant_emulator.model.sensors import output_matrix
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +191,7 @@ def test_a_bench_deployment_needs_no_fe_code(tmp_path, design):
 
     p = design.save(tmp_path / "d.npz")
     code = ("import sys\nfrom controller.commands.control import load_design\n"
-            f"load_design({str(p)!r}, None)\nimport controller.runtime, controller.rerun_log\n"
+            f"load_design({str(p)!r}, None)\nimport controller.runtime.loop, controller.runtime.rerun_log\n"
             "fe = [m for m in sys.modules if m.startswith('plant_emulator.') and m != 'plant_emulator.realtime']\n"
             "print(fe, 'scipy' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

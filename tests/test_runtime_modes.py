@@ -6,11 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller import gains, runtime, runtime_design as rd
+from controller.method import gains, runtime_design as rd
+
+from controller.runtime import loop as runtime
 from firmware_protocol.messages import Sample
-from plant_emulator import rig as rigmod, truth as truthmod
-from plant_emulator.rig import EmulatorConfig
-from plant_emulator.sensors import output_matrix
+from plant_emulator.model import rig as rigmod, truth as truthmod
+from plant_emulator.model.rig import EmulatorConfig
+from plant_emulator.model.sensors import output_matrix
 
 MISMATCH = """
 [emulator]
@@ -23,7 +25,7 @@ mass_error = 0.05
 
 
 #: The delay-robust law is opt-in ([observer] gains = "robust"; the default stays "discrete",
-#: which holds on a plant unlike its model: plant_emulator/rig.py ObserverConfig).
+#: which holds on a plant unlike its model: plant_emulator/model/rig.py ObserverConfig).
 BUILTIN = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
 ROBUST = '\n[observer]\ngains = "robust"\n'
 

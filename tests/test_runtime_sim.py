@@ -1,5 +1,5 @@
-"""``simulate DESIGN.npz`` (controller.runtime_sim) against independent references: the closed-loop
-matrices of controller.runtime_design (plant + observer + law + one-sample delay, clamp inactive)
+"""``simulate DESIGN.npz`` (controller.method.runtime_sim) against independent references: the closed-loop
+matrices of controller.method.runtime_design (plant + observer + law + one-sample delay, clamp inactive)
 and a step-by-step run of the runtime's own Controller.update and clamp on the emulator's exact
 stepper (clamp active); and the command's mode roles and warnings."""
 from __future__ import annotations
@@ -10,11 +10,13 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from controller import design_checks, runtime, runtime_design as rd, runtime_sim
-from controller.design_file import RuntimeDesign
+from controller.method import design_checks, runtime_design as rd, runtime_sim
+
+from controller.runtime import loop as runtime
+from controller.runtime.design_file import RuntimeDesign
 from firmware_protocol.messages import Sample
-from plant_emulator import rig as rigmod, truth as truthmod
-from plant_emulator.sensors import output_matrix
+from plant_emulator.model import rig as rigmod, truth as truthmod
+from plant_emulator.model.sensors import output_matrix
 
 BASE = (resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text("utf-8")
 # A truth model that is not the design model: finer mesh, damping, a stiffness error.

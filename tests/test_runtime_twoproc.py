@@ -64,7 +64,7 @@ def test_demo_controls_the_beam(demo):
 def test_demo_writes_plot_and_a_readable_recording(demo):
     """One merged recording (controller and plant) made without a `rerun` on PATH, verified by
     rerun's own CLI (shipped inside rerun-sdk), holding every entity the README lists."""
-    from controller.rrd_read import read, rerun_cli
+    from controller.runtime.rrd_read import read, rerun_cli
 
     out, d = demo
     assert (out / "demo.png").stat().st_size > 20_000
@@ -98,7 +98,7 @@ def test_demo_runs_a_plant_that_differs_from_the_design(tmp_path):
     """``demo --plant``: the emulator runs the plant rig (here 5 % stiffer and damped 0.5 %), the
     controller its own design; the summary names both and the loop still calms the beam."""
     plant = tmp_path / "bench.toml"
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     head, emu = rigmod.to_toml(rigmod.load("steel-cantilever")).split("[emulator]")
     emu = emu.replace("stiffness_error = 0.0", "stiffness_error = 0.05").replace("damping = 0.0", "damping = 0.005")
@@ -247,10 +247,12 @@ def test_a_loop_that_only_saturates_is_stopped(loop_core):
     commands the controller stops on its own (reason "saturated", a fault) and leaves 0 V."""
     import dataclasses
 
-    from controller import runtime, runtime_design as rd
+    from controller.runtime import loop as runtime
+
+    from controller.method import runtime_design as rd
     from firmware_protocol.links import open_link
     from firmware_protocol.messages import CommandCode
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     d = rd.build(rigmod.load("steel-cantilever"))
     wild = dataclasses.replace(d, K=d.K * 1e6)

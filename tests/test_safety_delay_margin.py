@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller import runtime_design as rd
-from plant_emulator import rig as rigmod, truth as truthmod
-from plant_emulator.rig import EmulatorConfig
+from controller.method import runtime_design as rd
+from plant_emulator.model import rig as rigmod, truth as truthmod
+from plant_emulator.model.rig import EmulatorConfig
 
 
 def cycle_radius(d: rd.RuntimeDesign, Ap, Bp, Cp, extra: int) -> float:

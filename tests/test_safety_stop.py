@@ -31,9 +31,11 @@ from pathlib import Path
 
 import pytest
 
-from controller import runtime, runtime_design as rd
+from controller.runtime import loop as runtime
+
+from controller.method import runtime_design as rd
 from firmware_protocol.links import open_link
-from plant_emulator import rig as rigmod
+from plant_emulator.model import rig as rigmod
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import runtime_design as rd
-from plant_emulator import rig as rigmod
+from controller.method import runtime_design as rd
+from plant_emulator.model import rig as rigmod
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
@@ -158,7 +158,7 @@ def test_the_controller_never_sends_more_than_the_amplifiers_limit(design, loop_
     it. An amplifier limited 1 % below the clamp (4158 V) is refused at the handshake, never armed."""
     import dataclasses
 
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol.links import open_link
     from firmware_protocol.messages import CommandCode
 
@@ -206,7 +206,7 @@ def test_nan_commands_are_sent_as_0v(design, loop_core, tmp_path):
     each counts as clamped, and the clamped-command guard stops the run (saturated, a fault)."""
     import dataclasses
 
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from firmware_protocol.links import open_link
     from firmware_protocol.messages import CommandCode
 

@@ -2,15 +2,15 @@
 (t* = 0.1 s, the eq. 29 step, the time-shared window switched every step) the displacement index
 U_d of the single-actuator cases of Tables 2, 4 and 6 is within 5 % of the printed value, and the
 paper's qualitative conclusions hold. The references are the paper's printed numbers (copied in
-controller.study), not our own outputs."""
+controller.method.study), not our own outputs."""
 from __future__ import annotations
 
 import pytest
 
-from controller import indices, offline
-from controller.study import PAPER_T2, PAPER_T4, PAPER_T6_UD_READ, THICKNESSES_MM, WEIGHTINGS
-from plant_emulator import rig as rigmod
-from plant_emulator.materials import PZT
+from controller.method import indices, offline
+from controller.method.study import PAPER_T2, PAPER_T4, PAPER_T6_UD_READ, THICKNESSES_MM, WEIGHTINGS
+from plant_emulator.model import rig as rigmod
+from plant_emulator.model.materials import PZT
 
 BASE = rigmod.load("steel-cantilever")
 

@@ -130,7 +130,7 @@ def run(args) -> int:
         if args.action == "status":
             st, ok = c.status, c.status is not None
             if st is not None and st.state in (State.FAULT, State.ESTOP):
-                from controller.runtime import fault_advice
+                from controller.runtime.loop import fault_advice
 
                 note = fault_advice(st.state, st.faults, args.link)
         elif args.action == "clear":

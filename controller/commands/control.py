@@ -54,11 +54,11 @@ def load_design(ref: str, rate: float | None):
 
     p = Path(ref)
     if p.suffix == ".npz" or (p.is_file() and p.read_bytes()[:2] == b"PK"):
-        from controller.design_file import RuntimeDesign
+        from controller.runtime.design_file import RuntimeDesign
 
         return RuntimeDesign.load(p)  # checks every field the runtime reads: DesignFileError
-    from controller import runtime_design as rd
-    from plant_emulator import rig as rigmod
+    from controller.method import runtime_design as rd
+    from plant_emulator.model import rig as rigmod
 
     return rd.build(rigmod.load(ref), rate)
 
@@ -86,9 +86,9 @@ def robust_range_problem(d, model_path: str | None) -> str | None:
     """Commissioning (issue 11): the plant's identified model outside the design's robust range."""
     if not model_path:
         return None
-    from controller import robustness
+    from controller.method import robustness
     from controller.cli import UsageError
-    from controller.modal_model import ModalModel, ModelFileError
+    from plant_emulator.model.modal_model import ModalModel, ModelFileError
 
     try:
         mm = ModalModel.load(model_path)
@@ -102,7 +102,7 @@ def robust_range_problem(d, model_path: str | None) -> str | None:
 
 
 def run(args) -> int:
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from controller.cli import UsageError
     from controller.errors import DesignFileError
     from controller.commands.linkopen import open_cli_link
@@ -141,7 +141,7 @@ def run(args) -> int:
     link = open_cli_link(url, "controller", d.node_id, args.faults)
     log = None
     if args.rrd or args.spawn_viewer:
-        from controller.rerun_log import RingLog
+        from controller.runtime.rerun_log import RingLog
 
         log = RingLog.for_design(d, rrd=args.rrd, spawn=args.spawn_viewer, recording_id=args.recording_id)
         if log.note:  # e.g. no display for --spawn-viewer: the recording goes to a file instead

@@ -44,7 +44,7 @@ def amplifier_of(ref: str, rate: float | None):
 
     p = Path(ref)
     if p.suffix == ".npz" or (p.is_file() and p.read_bytes()[:2] == b"PK"):
-        from controller.design_file import RuntimeDesign
+        from controller.runtime.design_file import RuntimeDesign
 
         d = RuntimeDesign.load(p)
         amp = d.meta.get("amplifier")
@@ -55,7 +55,7 @@ def amplifier_of(ref: str, rate: float | None):
             return AmplifierSpec.from_dict(amp), str(d.meta.get("rig", ref))
         except ValueError as exc:
             raise UsageError(f"{ref}: {exc}") from None
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
     from plant_emulator.wire import describe
 
     r = rigmod.load(ref)

@@ -146,11 +146,11 @@ def plot(path: Path, phases: dict, m: dict, labels: dict, dt: float, truth: dict
 def _clamp_kind(rig, j: int) -> str:
     """Which limit is actuator ``j``'s clamp: the material's depolarisation or strength limit, or
     the rig's ``[limits] voltage``."""
-    from plant_emulator.beam import build
+    from plant_emulator.model.beam import build
 
     model = build(rig.beam)
     cap = rig.limits.voltage
-    if cap > 0 and cap < float(model.voltage_limits[j]):
+    if cap > 0 and cap < float(model.material_clamp[j]):
         return "[limits] voltage"
     return f"{model.actuator_sections[j].voltage_limit_kind} limit"
 
@@ -158,7 +158,7 @@ def _clamp_kind(rig, j: int) -> str:
 def _truth(plant_rrd: Path, windows: dict, node: int, dt: float) -> dict | None:
     """The plant's true deflection at ``node`` and applied voltage, at full rate, per phase
     (device-time windows ``{name: (t0, t1)}``), read back from the plant's recording."""
-    from controller.rrd_read import read
+    from controller.runtime.rrd_read import read
 
     try:
         series, _ = read(plant_rrd)
@@ -178,20 +178,20 @@ def _truth(plant_rrd: Path, windows: dict, node: int, dt: float) -> dict | None:
 
 
 def run(args) -> int:
-    from controller import runtime
+    from controller.runtime import loop as runtime
     from controller.cli import UsageError
-    from controller.rerun_log import RingLog
-    from controller.rrd_read import rerun_cli
+    from controller.runtime.rerun_log import RingLog
+    from controller.runtime.rrd_read import rerun_cli
     from firmware_protocol.links import LinkClosed, open_link
     from firmware_protocol.messages import CommandCode
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     out = argtypes.check_output(args.out, "--out", directory=True)  # before the designs and the runs
     r = rigmod.load(args.rig)
     plant_ref = args.plant or args.rig
     plant = rigmod.load(plant_ref) if args.plant else r
     if args.design:
-        from controller.design_file import RuntimeDesign
+        from controller.runtime.design_file import RuntimeDesign
         from controller.errors import DesignFileError
 
         try:
@@ -199,7 +199,7 @@ def run(args) -> int:
         except DesignFileError as exc:
             raise UsageError(str(exc)) from None
     else:
-        from controller import runtime_design as rd
+        from controller.method import runtime_design as rd
 
         d = rd.build(r)
     st = d.meta["stability"]["design"]
@@ -322,7 +322,7 @@ def run(args) -> int:
         "lateness_p99_us": max((s["lateness_us"]["p99"] or 0) for s in stats),
         "compute_p50_us": final["compute_us"]["p50"],
         "busy_p50_us": final["busy_us"]["p50"],
-        "core": final.get("core"),  # which update core ran (controller.runtime, auto)
+        "core": final.get("core"),  # which update core ran (controller.runtime.loop, auto)
         "faults": [f for s in stats for f in s["faults"]],
         "log": logged,
         "warnings": warnings,

@@ -83,7 +83,7 @@ def mode_table(modes: list[dict], which: str, late: int) -> list[str]:
 def _load_model(path: str, rig):
     """A modal model for ``rig`` (identified from a sweep of it), or a one-line error."""
     from controller.cli import UsageError
-    from controller.modal_model import ModalModel, ModelFileError
+    from plant_emulator.model.modal_model import ModalModel, ModelFileError
 
     try:
         mm = ModalModel.load(path)
@@ -99,18 +99,18 @@ def _load_model(path: str, rig):
 
 
 def run(args) -> int:
-    from controller import runtime_design as rd
-    from plant_emulator import rig as rigmod
+    from controller.method import runtime_design as rd
+    from plant_emulator.model import rig as rigmod
 
     import sys
 
-    from controller import design_checks
+    from controller.method import design_checks
 
     argtypes.check_output(args.output, "-o/--output")
     r = rigmod.load(args.rig)
     model = _load_model(args.model, r) if args.model else None
     d = rd.build(r, args.rate, check_truth=args.check_truth, skip_singular=args.skip_singular, model=model)
-    from controller import robustness
+    from controller.method import robustness
     from controller.commands.linkopen import link_capacity
 
     d.meta["robustness"] = robustness.analyse(d)

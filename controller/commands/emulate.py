@@ -111,7 +111,7 @@ class OutputTrace:
 
 def run(args) -> int:
     from controller.cli import UsageError
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
     from plant_emulator.emulator import Emulator, Options, serve
     from plant_emulator.realtime import ExitReason
 
@@ -173,7 +173,7 @@ def run(args) -> int:
 
             time.sleep(0.2)
         link.close()
-        logged = log.stop() if log is not None else None
+        logged = log.close() if log is not None else None
     if reason == ExitReason.LINK_CLOSED:
         code = 1
     out = {"event": "summary", "reason": str(reason), "exit_code": code, **emu.summary(), "link": counters}

@@ -77,7 +77,7 @@ def _place(grid: np.ndarray, dt: float, t: np.ndarray, v: np.ndarray) -> tuple[n
 
 
 def _from_rrd(path: Path):
-    from controller.rrd_read import read
+    from controller.runtime.rrd_read import read
 
     try:
         s, events = read(path)

@@ -1,6 +1,6 @@
 """``piezohil identify SWEEP.npz [--rig RIG] [--modes K] [--json] -o MODEL.npz``: the modal model
 of a measured beam (frequencies, damping, per-mode actuator and sensor gains), printed beside the
-FE model's with a fit quality (:mod:`controller.identify`)."""
+FE model's with a fit quality (:mod:`controller.commission.identify`)."""
 from __future__ import annotations
 
 import json
@@ -21,9 +21,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from controller import identify as idm
+    from controller.commission import identify as idm
     from controller.errors import UsageError
-    from controller.modal_model import fe_model
+    from plant_emulator.model.modal_model import fe_model
 
     if args.modes is not None and not 1 <= args.modes <= 50:
         raise UsageError(f"--modes must be 1..50, got {args.modes}")
@@ -34,7 +34,7 @@ def run(args) -> int:
     fe = None
     rig = None
     if args.rig:
-        from plant_emulator import rig as rigmod
+        from plant_emulator.model import rig as rigmod
 
         rig = rigmod.load(args.rig)
         try:
@@ -49,7 +49,7 @@ def run(args) -> int:
     model.save(args.output)
     rep["file"] = args.output
     if args.plot or args.csv or args.rrd:
-        from controller import frf_plot
+        from controller.commission import frf_plot
 
         curves = frf_plot.identify_curves(sw, model, fe)
         if args.plot:

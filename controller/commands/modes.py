@@ -23,7 +23,7 @@ SHAPES = ("shape_y and shape_theta_per_m are the mass-normalised mode (phi^T M p
 
 def summary(rig, n_modes: int | None = None) -> dict:
     """The modal summary of ``rig`` as a JSON-ready dict."""
-    from plant_emulator import beam as beammod, modal
+    from plant_emulator.model import beam as beammod, modal
 
     model = beammod.build(rig.beam)
     mm = modal.analyse(model, n_modes)
@@ -56,7 +56,7 @@ def summary(rig, n_modes: int | None = None) -> dict:
         "actuators": [
             {"element": a.element, "material": a.material.name, "thickness_m": a.thickness,
              "moment_per_volt_Nm_per_V": float(model.moment_per_volt[j]),
-             "voltage_limit_v": float(model.voltage_limits[j]),
+             "voltage_limit_v": float(model.material_clamp[j]),
              "limit": model.actuator_sections[j].voltage_limit_kind}
             for j, a in enumerate(rig.beam.actuators)
         ],
@@ -65,7 +65,7 @@ def summary(rig, n_modes: int | None = None) -> dict:
 
 
 def run(args) -> int:
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
     from controller.cli import UsageError
 
     if args.modes is not None and args.modes < 1:

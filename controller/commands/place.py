@@ -55,9 +55,9 @@ class Progress:
 
 
 def run(args) -> int:
-    from controller import placement
+    from controller.method import placement
     from controller.cli import UsageError
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     r = rigmod.load(args.rig)
     if args.actuators < 1:

@@ -16,7 +16,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     if args.list:
         rigs = [rigmod.load(name) for name in rigmod.builtin_names()]

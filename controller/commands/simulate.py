@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from controller import argtypes
-from controller.laws import LAWS
+from controller.method.laws import LAWS
 
 MAX_SIM_BYTES = 2 << 30  #: state history of one simulate run
 
@@ -37,7 +37,7 @@ def register(sub) -> None:
 
 
 def overrides(rig, args):
-    from controller.offline import with_control
+    from controller.method.offline import with_control
 
     kw = {}
     for a, k in (("law", "law"), ("weighting", "weighting"), ("horizon", "horizon"),
@@ -51,9 +51,9 @@ def overrides(rig, args):
 def run(args) -> int:
     if Path(args.rig).suffix == ".npz":
         return run_design(args)
-    from controller import indices, offline
+    from controller.method import indices, offline
     from controller.cli import UsageError
-    from plant_emulator import rig as rigmod
+    from plant_emulator.model import rig as rigmod
 
     if args.rig_file or args.noise:
         raise UsageError("--rig-file and --noise apply to design files (DESIGN.npz) only")
@@ -90,14 +90,14 @@ def run(args) -> int:
         "time_sharing_interval_s": s.interval,
         "windows": [[m + 1 for m in w.modes] for w in s.law.windows] if s.law else [],
         "skipped_windows": [[m + 1 for m in w[0]] for w in s.law.skipped] if s.law else [],
-        "voltage_clamp_v": s.voltage_limits.tolist(),
+        "voltage_clamp_v": s.clamp.tolist(),
         "uncontrolled": indices.summary(u),
     })
     if args.plot:
-        from controller.plotting import time_histories
+        from controller.method.plotting import time_histories
 
         time_histories(u, c, args.plot, f"{r.name}: {r.control.law}, R = {r.control.weighting:g} "
-                       f"({args.reading} reading)", s.voltage_limits)
+                       f"({args.reading} reading)", s.clamp)
         out["plot"] = args.plot
     if args.json:
         print(json.dumps(out, indent=2))
@@ -127,9 +127,9 @@ def run_design(args) -> int:
     """``simulate DESIGN.npz``: the runtime design against its rig's truth model."""
     import sys
 
-    from controller import design_checks, runtime_sim
+    from controller.method import design_checks, runtime_sim
     from controller.cli import UsageError
-    from controller.design_file import RuntimeDesign
+    from controller.runtime.design_file import RuntimeDesign
 
     for flag in ("law", "weighting", "interval", "damping"):
         if getattr(args, flag) is not None:
@@ -138,7 +138,7 @@ def run_design(args) -> int:
     if args.reading != "piezohil" or args.skip_singular:
         raise UsageError("--reading and --skip-singular apply to rig simulations (use `design --skip-singular`)")
     d = RuntimeDesign.load(args.rig)
-    from plant_emulator.rig import RigError
+    from plant_emulator.model.rig import RigError
 
     try:
         rig = runtime_sim.rig_of(d, args.rig_file)
@@ -162,7 +162,7 @@ def run_design(args) -> int:
     for r, a, b in zip(roles, tip_u, tip_c):
         r["late_rms_at_load_node_m"] = {"uncontrolled": float(a), "controlled": float(b)}
     warns = design_checks.warnings_for(d, plant.frequencies_hz)
-    from controller.runtime import Options
+    from controller.runtime.loop import Options
 
     if out["longest_clamped_run_s"] >= Options().saturation_time:
         warns.append(f"warning: every command clamped for {out['longest_clamped_run_s']:.3g} s: the runtime's "
@@ -172,7 +172,7 @@ def run_design(args) -> int:
                 "voltage_clamp_v": d.clamp.tolist(), "modes": roles, "warnings": warns,
                 "truth_modes": plant.truth.n_modes, "noise": bool(args.noise)})
     if args.plot:
-        from controller.plotting import time_histories
+        from controller.method.plotting import time_histories
 
         time_histories(runtime_sim.histories(u, plant, d), runtime_sim.histories(c, plant, d), args.plot,
                        f"{args.rig} on {rig.name}'s truth model at {1 / d.dt:g} Hz (runtime design)", d.clamp)

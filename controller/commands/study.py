@@ -14,7 +14,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from controller import study
+    from controller.method import study
 
     from controller.argtypes import check_output
 

@@ -1,7 +1,7 @@
 """``piezohil sweep RIG|DESIGN.npz --link URL -o SWEEP.npz``: measure the frequency response of
 the beam over the link, from each actuator voltage to each sensor (H1, coherence).
 
-The amplifier is armed and driven by the runtime's own loop (:class:`controller.sweep.SweepController`):
+The amplifier is armed and driven by the runtime's own loop (:class:`controller.commission.sweep.SweepController`):
 the same handshake check, clamp, supervision and 0 V + DISARM on every way out as ``control``.
 The excitation's peak is ``--level`` volts, at most half of each actuator's clamp, ramped in and out.
 With ``--control on``, the emulator also shakes the beam with its RANDOM force at the rig's
@@ -61,7 +61,7 @@ def parse_band(text: str | None, rate: float) -> tuple[float, float]:
 
 def make_plan(args, d):
     from controller.errors import UsageError
-    from controller.sweep_signals import MAX_CLAMP_FRACTION, Plan
+    from controller.commission.sweep_signals import MAX_CLAMP_FRACTION, Plan
 
     dt = d.dt
     rate = 1.0 / dt
@@ -98,11 +98,13 @@ def make_plan(args, d):
 def run(args) -> int:
     import numpy as np
 
-    from controller import frf as frfmod, runtime
+    from controller.commission import frf as frfmod
+
+    from controller.runtime import loop as runtime
     from controller.commands.control import load_design
     from controller.commands.linkopen import open_cli_link
     from controller.errors import DesignFileError, UsageError
-    from controller.sweep import SweepController
+    from controller.commission.sweep import SweepController
     from firmware_protocol.messages import CommandCode
 
     try:
