@@ -45,7 +45,8 @@ def test_demo_controls_the_beam(demo):
     """With control on, the tip RMS over 0.6 s after the impulse is several times smaller than
     without. Prediction: the uncontrolled undamped tip keeps its amplitude A (RMS A/sqrt 2) while the
     controlled one decays at the design's rate s (about 30/s), so the RMS ratio is about
-    sqrt(2 s T) = 6 over T = 0.6 s (measured 5 to 6.3 on a quiet host). A loaded 2-core host skips
+    sqrt(2 s T) = 6 over T = 0.6 s (measured 5 to 6.3 on a quiet host with the old discrete gains; 4.7-5.1x
+    with the model-robust default, which gives mode 1 a quarter of the LQR's authority at 5 kHz). A loaded 2-core host skips
     cycles and emulator steps (the amplifier then holds its voltage), which slows the decay: with
     two other loop processes running we measured 2.4 to 5. We assert 2 (6 dB), and that after 0.2 s
     the controlled tip's peak is below 0.3 of the uncontrolled one's (measured 0.035 quiet, 0.14
@@ -59,6 +60,25 @@ def test_demo_controls_the_beam(demo):
         assert k in d
     assert d["settling_time_s"] < 0.3
     assert d["faults"] == []
+
+
+def test_demo_runs_at_the_rate_asked(tmp_path):
+    """--rate designs the controller and steps the emulator at that rate (both ends agree: the
+    handshake would refuse otherwise), and a saved design at another rate is refused by name."""
+    out = tmp_path / "demo10k"
+    p = subprocess.run([sys.executable, "-m", "controller.cli", "demo", "--rate", "10000", "--duration", "0.2",
+                        "--settle", "0.2", "--no-rrd", "--json", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    d = json.loads(p.stdout)
+    assert d["rate_hz"] == 10000 and d["emulator_rate_hz"] == 10000, d
+    assert d["peak_voltage_v"] <= d["clamp_v"]
+    design = tmp_path / "d5k.npz"
+    assert subprocess.run([sys.executable, "-m", "controller.cli", "design", "steel-cantilever", "-o", str(design)],
+                          capture_output=True, timeout=300, cwd=ROOT).returncode == 0
+    p = subprocess.run([sys.executable, "-m", "controller.cli", "demo", "--design", str(design), "--rate", "10000",
+                        "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert p.returncode == 2 and "runs at 5000 Hz" in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
 def test_demo_writes_plot_and_a_readable_recording(demo):

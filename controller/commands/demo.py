@@ -43,6 +43,8 @@ def register(sub) -> None:
                         "instead of --rig: the controller is designed for --rig (or --design), the plant differs")
     p.add_argument("--design", metavar="FILE.npz", default=None,
                    help="run the controller on this saved design instead of designing from --rig")
+    p.add_argument("--rate", type=argtypes.rate_hz(), default=None, metavar="HZ",
+                   help="loop rate (default the rig's [control] rate); the emulator steps at it too")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -201,7 +203,9 @@ def run(args) -> int:
     else:
         from controller.method import runtime_design as rd
 
-        d = rd.build(r)
+        d = rd.build(r, args.rate)
+    if args.design and args.rate is not None and args.rate != d.rate_hz:
+        raise UsageError(f"--rate {args.rate:g} Hz: the design {args.design} runs at {d.rate_hz:g} Hz (design it at that rate)")
     st = d.meta["stability"]["design"]
     if not st["stable"]:
         raise UsageError(f"the demo rig's design is unstable (radius {st['radius']:.6f})")
@@ -217,6 +221,8 @@ def run(args) -> int:
     rid = str(uuid.uuid4())
     ctl_rrd, plant_rrd = out / "controller.rrd", out / "plant.rrd"
     cmd = [sys.executable, "-m", "controller.cli", "emulate", plant_ref, "--link", emu_url, "--no-schedule"]
+    if args.rate is not None:
+        cmd += ["--rate", f"{d.rate_hz:g}"]
     if not args.no_rrd:
         cmd += ["--rrd", str(plant_rrd), "--recording-id", rid]
     emu = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -282,7 +288,8 @@ def run(args) -> int:
     missed = sum(s["missed_cycles"] for s in stats)
     missed_pct = 100.0 * missed / max(1, cycles + missed)
     clamp_kind = _clamp_kind(r, 0) if not args.design else "clamp"
-    res = {"rig": r.name, "plant": plant.name, "link": kind, "phases": {k: v["reason"] for k, v in phases.items()}}
+    res = {"rig": r.name, "plant": plant.name, "link": kind, "phases": {k: v["reason"] for k, v in phases.items()},
+           "rate_hz": d.rate_hz, "emulator_rate_hz": ready.get("rate_hz")}
     warnings = []
     if "on" in phases and "off" in phases:
         m = metrics(phases["off"]["t"], phases["off"]["tip"], phases["on"]["t"], phases["on"]["tip"], args.duration)

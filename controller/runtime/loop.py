@@ -129,7 +129,7 @@ class Stats:
     faults: list = field(default_factory=list)
     late: Histogram = field(default_factory=Histogram)
     compute: Histogram = field(default_factory=Histogram)  # observer + law + clamp
-    busy: Histogram = field(default_factory=Histogram)  # read + update + write
+    busy: Histogram = field(default_factory=Histogram)  # read + update + write, cycles that answered a sample
 
 
 class FeedbackLaw:
@@ -708,7 +708,8 @@ class Controller:
                     fn()
             st.cycles += 1
             st.late.add_ns(late)
-            st.busy.add_ns(now() - start)
+            if v is not None:  # a stale cycle reads nothing and writes nothing: not a busy time
+                st.busy.add_ns(now() - start)
             rate.tick()
 
     def _finish(self, reason: ExitReason) -> ExitReason:
