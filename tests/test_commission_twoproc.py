@@ -66,7 +66,7 @@ def commissioned(tmp_path_factory):
     from plant_emulator.model import rig as rigmod
 
     plant = out / "mismatched.toml"
-    plant.write_text((Path(rigmod.__file__).parents[1] / "rigs" / f"{RIG}.toml").read_text() + MISMATCH)
+    plant.write_text(rigmod.builtin_text(RIG) + MISMATCH)
     faults = []
     for _ in range(3):
         emu = Emulator(plant)
@@ -159,7 +159,7 @@ def designs(commissioned, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("designs")
     nominal = out / "nominal.toml"  # the FE design with the nominal sampled LQR gains (no model band)
-    nominal.write_text((Path(rigmod.__file__).parents[1] / "rigs" / f"{RIG}.toml").read_text()
+    nominal.write_text(rigmod.builtin_text(RIG)
                        + '\n[observer]\ngains = "discrete"\n')
     for name, rig, extra in (("fe", RIG, []), ("nominal", nominal, []),
                              ("id", RIG, ["--model", commissioned["out"] / "model.npz"])):
@@ -206,7 +206,7 @@ def damped_matched_rig(tmp_path) -> Path:
     from plant_emulator.model import rig as rigmod
 
     path = tmp_path / "matched-damped.toml"
-    path.write_text((Path(rigmod.__file__).parents[1] / "rigs" / f"{RIG}.toml").read_text()
+    path.write_text(rigmod.builtin_text(RIG)
                     + "\n[emulator]\ndamping = 0.003\n")
     return path
 

@@ -97,7 +97,6 @@ def test_identify_sees_late_setpoints(truth, fe_design):
     15 % (the plain projection gave mode 3 at 0.2 of its gain, and flipped its sign at 0.7 late)."""
     from controller.commission.identify import identify
     from plant_emulator.model.modal_model import fe_model
-    from controller.commission import sweep as swmod
     from plant_emulator.model import rig as rigmod
 
     sw = simulated_sweep(truth, fe_design, 0.3, late=0.5)

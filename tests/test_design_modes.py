@@ -13,7 +13,7 @@ import pytest
 from controller.method import gains, offline, runtime_design as rd, stability
 from plant_emulator.model import rig as rigmod, truth as truthmod
 
-BUILTIN = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+BUILTIN = rigmod.builtin_text("steel-cantilever")
 MISMATCH = """
 [emulator]
 refine = 10

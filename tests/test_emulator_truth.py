@@ -134,7 +134,7 @@ def test_parameter_errors_and_truncation():
 
 
 def test_emulator_table_is_validated():
-    text = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+    text = rigmod.builtin_text("steel-cantilever")
     good = rigmod.loads(text + "\n[emulator]\nrefine = 3\ndamping = [0.01, 0.02]\nrate = 10000.0\n")
     assert good.emulator_config.refine == 3 and good.emulator_config.damping == (0.01, 0.02)
     for bad, field in [("refine = 0", "emulator.refine"), ("damping = 1.5", "emulator.damping"),

@@ -136,7 +136,7 @@ def test_cantools_setpoint_applied_and_samples_decode_within_one_count(rig_path)
                 break
         assert session and hs_seen
         pty.send(ids["COMMAND"], db.encode_message("COMMAND", {"code": 1, "node": 0, "session": session, "key": 0}))
-        seq, readings, times = 0, [], []
+        seq, readings = 0, []
         part = {}
         end = time.monotonic() + 0.8
         for cid, p in pty.frames(0.8):

@@ -97,3 +97,13 @@ def test_rig_json_roundtrip_is_loadable(cli):
     d = json.loads(cli("rig", "steel-cantilever-two", "--json", check=True).stdout)
     assert [a["element"] for a in d["actuator"]] == [1, 3]
     assert d["actuator"][0]["material"]["max_field"] == 1e6
+
+
+def test_builtin_text_is_what_load_reads():
+    """A bench's plant file extends a built-in rig's text; that text loads to the same rig."""
+    from plant_emulator.model import rig as rigmod
+
+    for name in rigmod.builtin_names():
+        assert rigmod.loads(rigmod.builtin_text(name), f"builtin:{name}", name) == rigmod.load(name)
+    with pytest.raises(rigmod.RigError, match="no built-in rig of that name"):
+        rigmod.builtin_text("no-such-rig")

@@ -146,7 +146,7 @@ def test_design_reports_stability_and_refuses_unstable(rig, cli, tmp_path):
     # small asks, with the sampled LQR's gains, for gains the sampled loop cannot hold: the check
     # refuses it. (Delay-robust gains for two late samples pick smaller ones that it holds: issue 16.)
     p = tmp_path / "wild.toml"
-    text = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+    text = rigmod.builtin_text("steel-cantilever")
     wild = text.replace("weighting = 50.0", "weighting = 1e-3") + "\n[observer]\ncontrol_modes = 3\n"
     p.write_text(wild + "gains = \"robust\"\nlate_samples = 2\n")
     assert rd.build(rigmod.load(p), 5000).meta["stability"]["design"]["stable"]

@@ -26,7 +26,7 @@ mass_error = 0.05
 
 #: The delay-robust law is opt-in ([observer] gains = "robust"; the default stays "discrete",
 #: which holds on a plant unlike its model: plant_emulator/model/rig.py ObserverConfig).
-BUILTIN = (rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+BUILTIN = rigmod.builtin_text("steel-cantilever")
 ROBUST = '\n[observer]\ngains = "robust"\n'
 
 
@@ -78,7 +78,7 @@ def test_every_dampable_mode_below_nyquist_is_controlled(rig, designs, tmp_path,
         d = designs[rate]
     else:
         p = tmp_path / "late.toml"
-        p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+        p.write_text(rigmod.builtin_text("steel-cantilever")
                      + f"\n[observer]\ngains = \"robust\"\nlate_samples = {late}\n")
         d = rd.build(rigmod.load(p), rate)
     modes = d.meta["modes"]
@@ -193,7 +193,7 @@ def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tm
     measured 0.83, 0.48 and 0.91 at 5, 10 and 20 kHz, the 10 kHz one on the 11 kHz mode with one
     late setpoint). Modes dying by more than 1e-6 a cycle on their own are not resolved."""
     p = tmp_path / "mis.toml"
-    p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text() + MISMATCH + ROBUST)
+    p.write_text(rigmod.builtin_text("steel-cantilever") + MISMATCH + ROBUST)
     for rate in (5000, 10000, 20000):
         d = rd.build(rigmod.load(p), rate, check_truth=True)  # the [emulator] truth only when asked (issue 11)
         t = d.meta["stability"]["truth"]
@@ -207,7 +207,7 @@ def test_mismatched_plant_stays_stable_and_spillover_above_nyquist_is_bounded(tm
 
 def test_bad_late_samples_is_one_clear_line(tmp_path, cli):
     p = tmp_path / "late.toml"
-    p.write_text((rigmod.resources.files("plant_emulator") / "rigs" / "steel-cantilever.toml").read_text()
+    p.write_text(rigmod.builtin_text("steel-cantilever")
                  + "\n[observer]\nlate_samples = 5\n")
     proc = cli("design", str(p), "-o", str(tmp_path / "d.npz"))
     assert proc.returncode == 2 and "observer.late_samples" in proc.stderr and "Traceback" not in proc.stderr

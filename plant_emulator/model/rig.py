@@ -634,6 +634,13 @@ def builtin_names() -> list[str]:
     return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
 
 
+def builtin_text(name: str) -> str:
+    """The TOML text of the built-in rig ``name`` (to extend it, as a bench's plant file does)."""
+    if name not in builtin_names():
+        raise RigError(name, "", f"no built-in rig of that name (built in: {', '.join(builtin_names())})")
+    return (resources.files("plant_emulator") / "rigs" / f"{name}.toml").read_text("utf-8")
+
+
 def loads(text: str, source: str = "<string>", name: str = "") -> Rig:
     """Load a rig from TOML text."""
     if len(text) > MAX_FILE_BYTES:
@@ -660,8 +667,7 @@ def load(ref: str | Path) -> Rig:
         return loads(text, str(p), p.stem)
     name = str(ref)
     if name in builtin_names():
-        text = (resources.files("plant_emulator") / "rigs" / f"{name}.toml").read_text("utf-8")
-        return loads(text, f"builtin:{name}", name)
+        return loads(builtin_text(name), f"builtin:{name}", name)
     if p.exists():
         raise RigError(str(p), "", "is not a file")
     raise RigError(str(ref), "", f"no such rig file, and no built-in rig of that name "
