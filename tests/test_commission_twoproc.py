@@ -177,28 +177,37 @@ def test_identified_design_records_its_model_and_range(designs):
     assert "truth" not in d["fe"].meta["stability"]  # the [emulator] table is not read unless asked
     fr = d["id"].meta["robustness"]["freq_range"]
     assert fr[0] <= 0.9 and fr[1] >= 1.0
+    # a measured model's band is the drift allowance, not the FE mesh's error
+    from controller.method.runtime_design import IDENTIFIED_TOLERANCE
+
+    bands = [m["model_band"] for m in d["id"].meta["modes"] if m.get("model_band")]
+    assert bands and all(b == pytest.approx([1 - IDENTIFIED_TOLERANCE, 1 + IDENTIFIED_TOLERANCE]) for b in bands)
+    assert any(m["model_band"][1] > 1.2 for m in d["fe"].meta["modes"] if m.get("model_band"))
 
 
-def judge(a: dict, against_nominal: bool = True) -> None:
-    """The identified design on the mismatched plant against the FE design on matched plants, same
-    impulse. Its attenuation ratio within 15 % of the matched case's on a plant with the same
-    damping (a damped beam's uncontrolled response decays by itself, which shrinks any loop's ratio:
-    6.3x undamped, 3.6x with zeta 0.003, for the same FE loop on the same FE plant), and its controlled
-    tip RMS no more than 15 % above the undamped matched case's (the same impulse, so directly
-    comparable). The FE design with the nominal gains (``gains = "discrete"``, no model band) on the
-    mismatched plant does worse on both (by 11 % in attenuation, measured; 2.7x where the identified
-    design with those gains made 5.1-5.7x before the model-robust default, which also widens an
-    identified model's band by 10 %: docs/RUNTIME_MODES.md); the default FE design (model-robust gains, whose
-    +-10 % band covers this plant's -10 % stiffness) holds up there, and the identified design is
-    within 15 % of it."""
+def judge(a: dict, exact: bool = True) -> None:
+    """The identified design on the mismatched plant against the FE designs, same impulse. Its
+    attenuation ratio within 15 % of the matched case's on a plant with the same damping (a damped
+    beam's uncontrolled response decays by itself, which shrinks any loop's ratio: 4.8x undamped,
+    2.8x with zeta 0.003, for the same FE loop on the same FE plant), and its controlled tip RMS no
+    more than 15 % above the undamped matched case's (the same impulse, so directly comparable).
+    Against the default FE design on the same mismatched plant (model-robust gains, whose +-10 %
+    band covers this plant): better, because the identified model's band is +-3 %
+    (IDENTIFIED_TOLERANCE), which lets mode 1 have half of the LQR's authority instead of a
+    quarter (measured 3.99x against 3.05x, controlled RMS 1.68 against 2.20 um); in exact simulation
+    by 15 % and 10 %, over the link (timing noise) by 5 % in attenuation. The FE design with the
+    nominal gains (``gains = "discrete"``, no model band) does worse there too (2.7x)."""
     ident, nominal_mis, fe_mis = a["identified_on_mismatched"], a.get("nominal_on_mismatched"), a["fe_on_mismatched"]
     matched, damped = a["fe_on_matched"], a["fe_on_matched_damped"]
     assert ident["tip_attenuation"] >= 0.85 * damped["tip_attenuation"], a
     assert ident["tip_rms_controlled_m"] <= 1.15 * matched["tip_rms_controlled_m"], a
-    if against_nominal:  # exact simulation only: over a link the nominal design's margin varies by run
+    if exact:  # over a link the nominal design's margin varies by run; it is simulated only
         assert ident["tip_attenuation"] > 1.05 * nominal_mis["tip_attenuation"], a
         assert ident["tip_rms_controlled_m"] < nominal_mis["tip_rms_controlled_m"], a
-    assert ident["tip_attenuation"] >= 0.85 * fe_mis["tip_attenuation"], a
+        assert ident["tip_attenuation"] >= 1.15 * fe_mis["tip_attenuation"], a
+        assert ident["tip_rms_controlled_m"] <= 0.90 * fe_mis["tip_rms_controlled_m"], a
+    else:
+        assert ident["tip_attenuation"] >= 1.05 * fe_mis["tip_attenuation"], a
 
 
 def damped_matched_rig(tmp_path) -> Path:
@@ -214,8 +223,8 @@ def damped_matched_rig(tmp_path) -> Path:
 def test_identified_design_restores_the_loop_exactly(commissioned, designs, tmp_path):
     """On an ideal host: exact ZOH simulation of each plant with the runtime's observer and law
     (measured with the model-robust default: FE design 4.8x on its plant, 2.8x with zeta 0.003,
-    3.05x on the mismatched plant; the nominal-gain FE design 2.7x there; identified design 3.0x,
-    controlled tip RMS 2.24 um against 2.24 um matched)."""
+    3.05x on the mismatched plant; the nominal-gain FE design 2.7x there; identified design 3.99x,
+    controlled tip RMS 1.68 um against 2.24 um matched)."""
     from controller.commission.impulse_check import simulate_attenuation
     from plant_emulator.model import rig as rigmod, truth as truthmod
 
@@ -264,7 +273,7 @@ def test_identified_design_restores_the_loop_over_the_link(commissioned, designs
     print("over the link (attenuation, controlled tip RMS um, fraction of emulator steps skipped):", summary)
     if max(v["skipped"] for v in a.values()) > 0.10:
         pytest.skip(f"the host skipped too many emulator steps to judge 15 %: {summary}")
-    judge(a, against_nominal=False)
+    judge(a, exact=False)
 
 
 def test_control_refuses_a_design_whose_range_excludes_the_measured_plant(commissioned, designs, tmp_path):

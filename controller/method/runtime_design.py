@@ -237,6 +237,13 @@ NYQUIST_MARGIN = 0.10
 #: to +-10 % each give frequencies within about +-10 %; the issue-16 mismatch is x0.926).
 MODEL_TOLERANCE = 0.10
 
+#: Relative frequency tolerance of an identified design model: its frequencies are measured on the
+#: bench (within 0.01-0.1 % of the emulated truth over every commissioning run so far), so its band
+#: is what the beam may drift by between the sweep and the run (temperature, clamping), not a
+#: model's error. At +-10 % the identified design on the mismatched plant gave mode 1 a quarter of
+#: its authority (simulated 2.94x, no better than the FE design's 3.05x); at +-3 % a half (3.99x).
+IDENTIFIED_TOLERANCE = 0.03
+
 #: The finer mesh (elements per design element) whose frequencies bound an FE design model's
 #: discretisation error (the built-in cantilever's modes 1-5 converge to 1 % by 8).
 MESH_CHECK_REFINE = 8
@@ -264,20 +271,21 @@ def model_bands(rig: Rig, design: ModalModel) -> list[tuple[float, float]]:
     decay over. An FE design model: from 1 to the ratio of the rig's beam on a finer mesh
     (``MESH_CHECK_REFINE`` times the rig's, or twice the design's; lumped and consistent mass)
     to the design mesh, widened
-    by ``MODEL_TOLERANCE`` either way. An identified model: ``1 -+ MODEL_TOLERANCE`` (its
+    by ``MODEL_TOLERANCE`` either way. An identified model: ``1 -+ IDENTIFIED_TOLERANCE`` (its
     frequencies are measured). Reads the rig's beam, never its ``[emulator]`` table."""
     n = design.n_modes
-    lo, hi = np.ones(n), np.ones(n)
-    if design.source.get("kind") == "fe":
-        from plant_emulator.model import beam as beammod, modal as modalmod
+    if design.source.get("kind") != "fe":
+        return [(1 - IDENTIFIED_TOLERANCE, 1 + IDENTIFIED_TOLERANCE)] * n
+    from plant_emulator.model import beam as beammod, modal as modalmod
 
-        fine = max(MESH_CHECK_REFINE, 2 * int(design.source.get("refine", 1)))
-        meshes = [(fine, "lumped"), (fine, "consistent"), (1, rig.beam.mass_matrix)]
-        for refine, mass in meshes:
-            spec = replace(rig.beam.refined(refine), mass_matrix=mass)
-            w = modalmod.analyse(beammod.build(spec), n).omega[:n]
-            r = w / design.omega[:len(w)]
-            lo[:len(r)], hi[:len(r)] = np.minimum(lo[:len(r)], r), np.maximum(hi[:len(r)], r)
+    lo, hi = np.ones(n), np.ones(n)
+    fine = max(MESH_CHECK_REFINE, 2 * int(design.source.get("refine", 1)))
+    meshes = [(fine, "lumped"), (fine, "consistent"), (1, rig.beam.mass_matrix)]
+    for refine, mass in meshes:
+        spec = replace(rig.beam.refined(refine), mass_matrix=mass)
+        w = modalmod.analyse(beammod.build(spec), n).omega[:n]
+        r = w / design.omega[:len(w)]
+        lo[:len(r)], hi[:len(r)] = np.minimum(lo[:len(r)], r), np.maximum(hi[:len(r)], r)
     return [(float(a * (1 - MODEL_TOLERANCE)), float(b * (1 + MODEL_TOLERANCE))) for a, b in zip(lo, hi)]
 
 
