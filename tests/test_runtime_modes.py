@@ -267,3 +267,18 @@ def test_design_decays_when_the_controller_misses_cycles(rig, designs):
     assert one_step.n_windows >= 2
     E = _every(one_step, rig, one_step.n_windows, 3000)
     assert E[-1, :n].sum() > 0.1 * E[0, :n].sum()
+
+
+def test_default_design_bounds_spillover_on_the_mismatched_plant(tmp_path):
+    """The default (model-robust) design on the issue-16 mismatched plant: the truth loop decays and
+    every truth mode above the Nyquist frequency, up to four loop rates, keeps at least half of its
+    open-loop decay rate on time and one or two late (measured 0.99 / 0.97 / 0.77 at 5 / 10 / 20
+    kHz; before the ratio was limited to four loop rates a 1.1 MHz mode's crowded eigenvalues read
+    0.014 at 5 kHz). Its first mode decays at least 5x faster than open loop."""
+    p = tmp_path / "mis.toml"
+    p.write_text(rigmod.builtin_text("steel-cantilever") + MISMATCH)
+    for rate in (5000, 10000, 20000):
+        d = rd.build(rigmod.load(p), rate, check_truth=True)
+        t = d.meta["stability"]["truth"]
+        assert t["stable"] and t["above_nyquist_min_rate_ratio"] > 0.5, (rate, t)
+        assert d.meta["truth_modes"][0]["decay_rate_per_s"] > 5 * d.meta["truth_modes"][0]["open_loop_decay_rate_per_s"]

@@ -695,9 +695,13 @@ def spillover_ratio(modes: list[dict]) -> float | None:
     """The bound on control spillover into the modes above the Nyquist frequency: the smallest
     ratio, over those modes and every timing, of the closed-loop decay rate to the open-loop one
     (1: untouched; below 1: spillover takes some of their damping; negative: it drives them).
+    Only modes up to ``CHECK_BAND`` loop rates: above, a mode loses e^-4 of its amplitude a step
+    or more and the eigenvalues of such modes crowd near the origin, so the one assigned to a mode
+    is not reliably its own (at 5 kHz a 1.1 MHz truth mode read 0.014 through a neighbour's).
     None when no such mode has damping to compare with."""
     r = [min([x["decay_rate_per_s"], *x["late_decay_rates_per_s"]]) / x["open_loop_decay_rate_per_s"]
-         for x in modes if x["above_nyquist"] and x["open_loop_decay_rate_per_s"] > 0 and x["resolved"]]
+         for x in modes if x["above_nyquist"] and x["open_loop_decay_rate_per_s"] > 0 and x["resolved"]
+         and x["samples_per_period"] * CHECK_BAND >= 1.0]
     return float(min(r)) if r else None
 
 
