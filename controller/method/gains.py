@@ -116,6 +116,14 @@ def worst_decay_rate(w: float, dt: float, kp, kv, late_samples: int, zeta: float
     return out
 
 
+def _finer_cell(gain_ratio: float, phase: float, lg: np.ndarray, ph: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The next, finer search grid (9 x 9) around the best cell (``gain_ratio`` of the LQR's gain,
+    ``phase`` [rad]) of the grid ``lg`` (log10 gain ratios) x ``ph``, gains kept within the LQR's."""
+    g0 = np.log10(gain_ratio)
+    dlg, dph = (lg[1] - lg[0]), (ph[1] - ph[0])
+    return np.clip(np.linspace(g0 - dlg, g0 + dlg, 9), -3.0, 0.0), np.linspace(phase - dph, phase + dph, 9)
+
+
 def robust_feedback_rows(omega: np.ndarray, R: float, dt: float, late_samples: int = 2,
                          zeta: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per mode, the gains ``(kp, kv)`` of ``f = -(kp u + kv u')`` that maximise the worst decay
@@ -141,10 +149,7 @@ def robust_feedback_rows(omega: np.ndarray, R: float, dt: float, late_samples: i
             j = int(np.argmax(r))
             if r[j] > best[0]:
                 best = (float(r[j]), float(kp[j]), float(kv[j]))
-            g0, p0 = np.log10(G.ravel()[j] / gL), P.ravel()[j]
-            dlg, dph = (lg[1] - lg[0]), (ph[1] - ph[0])
-            lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 9), -3.0, 0.0)
-            ph = np.linspace(p0 - dph, p0 + dph, 9)
+            lg, ph = _finer_cell(G.ravel()[j] / gL, P.ravel()[j], lg, ph)
         rate_out[i], kp_out[i], kv_out[i] = best
     return kp_out, kv_out, rate_out
 
@@ -228,10 +233,7 @@ def band_robust_rows(omega: np.ndarray, R: float, dt: float, late_samples: int, 
             j = int(np.argmax(r))
             if r[j] > best[0]:
                 best = (float(r[j]), float(kp[j]), float(kv[j]))
-            g0, p0 = np.log10(G.ravel()[j] / gL), P.ravel()[j]
-            dlg, dph = (lg[1] - lg[0]), (ph[1] - ph[0])
-            lg = np.clip(np.linspace(g0 - dlg, g0 + dlg, 9), -3.0, 0.0)
-            ph = np.linspace(p0 - dph, p0 + dph, 9)
+            lg, ph = _finer_cell(G.ravel()[j] / gL, P.ravel()[j], lg, ph)
         rate_out[i], kp_out[i], kv_out[i] = best
     _BAND_CACHE[key] = (kp_out.copy(), kv_out.copy(), rate_out.copy())
     return kp_out, kv_out, rate_out
