@@ -12,6 +12,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: The issue-16 mismatched plant: the built-in cantilever as a bench would be, unlike its FE model
+#: (a converged mesh, consistent mass, damping, stiffness -10 %, mass +5 %), appended to a rig's TOML.
+MISMATCH = """
+[emulator]
+refine = 10
+mass_matrix = "consistent"
+damping = 0.003
+stiffness_error = -0.10
+mass_error = 0.05
+"""
+
 
 def run_cli(*args: str, timeout: float = 120, check: bool = False, **kw) -> subprocess.CompletedProcess:
     """Run ``piezohil ARGS`` as a separate process (the installed console entry point's module)."""

@@ -14,12 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import MISMATCH, ROOT
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 RIG = "steel-cantilever"
-MISMATCH = ('\n[emulator]\nrefine = 10\nmass_matrix = "consistent"\ndamping = 0.003\n'
-            'stiffness_error = -0.10\nmass_error = 0.05\n')
 
 
 def cli(*args, timeout=240):

@@ -10,18 +10,12 @@ import json
 import numpy as np
 import pytest
 
+from conftest import MISMATCH
+
 from controller.method import gains, offline, runtime_design as rd, stability
 from plant_emulator.model import rig as rigmod, truth as truthmod
 
 BUILTIN = rigmod.builtin_text("steel-cantilever")
-MISMATCH = """
-[emulator]
-refine = 10
-mass_matrix = "consistent"
-damping = 0.003
-stiffness_error = -0.10
-mass_error = 0.05
-"""
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import MISMATCH
+
 from controller.method import gains, runtime_design as rd
 
 from controller.runtime import loop as runtime
@@ -14,18 +16,10 @@ from plant_emulator.model import rig as rigmod, truth as truthmod
 from plant_emulator.model.rig import EmulatorConfig
 from plant_emulator.model.sensors import output_matrix
 
-MISMATCH = """
-[emulator]
-refine = 10
-mass_matrix = "consistent"
-damping = 0.003
-stiffness_error = -0.10
-mass_error = 0.05
-"""
 
 
-#: The delay-robust law is opt-in ([observer] gains = "robust"; the default stays "discrete",
-#: which holds on a plant unlike its model: plant_emulator/model/rig.py ObserverConfig).
+#: The delay-robust law is opt-in ([observer] gains = "robust"; the default is "robust-model", which
+#: holds on a plant unlike its model: plant_emulator/model/rig.py ObserverConfig).
 BUILTIN = rigmod.builtin_text("steel-cantilever")
 ROBUST = '\n[observer]\ngains = "robust"\n'
 
