@@ -84,6 +84,25 @@ def _mode_zoh(w: float, dt: float, zeta: float) -> tuple[np.ndarray, np.ndarray]
     return zoh(modal_state_matrix(np.array([w]), zeta), modal_input_matrix(np.array([[1.0]])), dt)
 
 
+def _loop_matrices(model: tuple[np.ndarray, np.ndarray], plant: tuple[np.ndarray, np.ndarray], kp, kv,
+                   late: int) -> np.ndarray:
+    """One cycle map per gain pair: the plant ``(Ap, Bp)`` holding the command ``late`` samples
+    old, the command ``-K x_pred`` from the prediction on the model ``(Am, Bm)``. State
+    ``[u, u', c_0 .. c_late]``."""
+    (Am, Bm), (Ap, Bp) = model, plant
+    kp, kv = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kv, float))
+    K = np.stack([kp, kv], axis=1)
+    d = 3 + late
+    M = np.zeros((len(kp), d, d))
+    M[:, :2, :2] = Ap
+    M[:, :2, 2 + late] = Bp[:, 0]
+    M[:, 2, :2] = -K @ Am  # the command from the prediction x_k+1 = Am x_k + Bm c_0
+    M[:, 2, 2] = -(K @ Bm)[:, 0]
+    for j in range(1, late + 1):
+        M[:, 2 + j, 1 + j] = 1.0
+    return M
+
+
 def delay_loop_matrices(w: float, dt: float, kp: np.ndarray, kv: np.ndarray, late: int,
                         zeta: float = 0.0, zoh_: tuple | None = None) -> np.ndarray:
     """Batched one-step maps (N, 3 + late, 3 + late) of one mode ``u'' + 2 zeta w u' + w^2 u = f``
@@ -91,17 +110,7 @@ def delay_loop_matrices(w: float, dt: float, kp: np.ndarray, kv: np.ndarray, lat
     when the plant holds the command ``late`` samples older than the prediction assumes. State
     ``[u, u', c_0 .. c_late]``, ``c_0`` the newest command, ``c_late`` the one the plant holds."""
     Ad, Bd = zoh_ if zoh_ is not None else _mode_zoh(w, dt, zeta)
-    kp, kv = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kv, float))
-    K = np.stack([kp, kv], axis=1)
-    d = 3 + late
-    M = np.zeros((len(kp), d, d))
-    M[:, :2, :2] = Ad
-    M[:, :2, 2 + late] = Bd[:, 0]
-    M[:, 2, :2] = -K @ Ad  # the command from the prediction x_k+1 = Ad x_k + Bd c_0
-    M[:, 2, 2] = -(K @ Bd)[:, 0]
-    for j in range(1, late + 1):
-        M[:, 2 + j, 1 + j] = 1.0
-    return M
+    return _loop_matrices((Ad, Bd), (Ad, Bd), kp, kv, late)
 
 
 def worst_decay_rate(w: float, dt: float, kp, kv, late_samples: int, zeta: float = 0.0) -> np.ndarray:
@@ -169,17 +178,7 @@ def mismatch_loop_matrices(w: float, s: float, dt: float, kp: np.ndarray, kv: np
     ``zeta``) while the prediction and the gains assume ``w`` (undamped). ``zohs``: the two ZOH
     models ``((Am, Bm), (Ap, Bp))`` when already computed."""
     (Am, Bm), (Ap, Bp) = zohs if zohs is not None else (_mode_zoh(w, dt, 0.0), _mode_zoh(s * w, dt, zeta))
-    kp, kv = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kv, float))
-    K = np.stack([kp, kv], axis=1)
-    d = 3 + late
-    M = np.zeros((len(kp), d, d))
-    M[:, :2, :2] = Ap
-    M[:, :2, 2 + late] = Bp[:, 0]
-    M[:, 2, :2] = -K @ Am
-    M[:, 2, 2] = -(K @ Bm)[:, 0]
-    for j in range(1, late + 1):
-        M[:, 2 + j, 1 + j] = 1.0
-    return M
+    return _loop_matrices((Am, Bm), (Ap, Bp), kp, kv, late)
 
 
 def worst_band_rate(w: float, dt: float, kp, kv, late_samples: int, scales, zeta: float = 0.0) -> np.ndarray:
